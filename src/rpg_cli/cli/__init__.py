@@ -1,0 +1,1 @@
+"""The `rpg` command line: thin typer functions, no algorithm code (STYLE: nerfstudio)."""

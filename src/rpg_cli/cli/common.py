@@ -1,0 +1,73 @@
+"""What every command shares: error → exit-code mapping, JSON output, not-yet-implemented."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import traceback
+from typing import Any, Callable, NoReturn
+
+import typer
+
+from rpg_cli.console import CONSOLE
+from rpg_cli.errors import InputError
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+
+def _one_line(msg: str) -> str:
+    return " ".join(str(msg).split())
+
+
+def fail(message: str, code: int = EXIT_INPUT) -> NoReturn:
+    """Print one line on stderr and exit with `code`."""
+    CONSOLE.print(f"[bold red]error:[/] {_one_line(message)}", soft_wrap=True, markup=True)
+    raise typer.Exit(code)
+
+
+def run_guarded(fn: Callable[[], Any], verbose: bool = False) -> Any:
+    """Run a command body, mapping errors to rpg's exit codes (0 ok, 2 bad input, 1 internal, 130 SIGINT)."""
+    try:
+        return fn()
+    except typer.Exit:
+        raise
+    except InputError as e:
+        fail(str(e), EXIT_INPUT)
+    except KeyboardInterrupt:
+        CONSOLE.print("[bold yellow]interrupted:[/] stopped cleanly; rerun the same command to resume")
+        raise typer.Exit(EXIT_INTERRUPTED)
+    except MemoryError:
+        fail("out of memory; try a lower --octree-resolution or fewer views", EXIT_INTERNAL)
+    except Exception as e:  # noqa: BLE001 - the last line of defence: never a bare traceback
+        if verbose or os.environ.get("RPG_TRACEBACK"):
+            traceback.print_exc(file=sys.stderr)
+        fail(f"internal error: {type(e).__name__}: {e} (rerun with -v for the traceback)", EXIT_INTERNAL)
+
+
+def emit_json(obj: dict[str, Any]) -> None:
+    """Print exactly one JSON object on stdout."""
+    sys.stdout.write(json.dumps(obj, sort_keys=True, default=_json_default) + "\n")
+    sys.stdout.flush()
+
+
+def _json_default(o: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, np.generic):
+            return o.item()
+    except ImportError:  # pragma: no cover
+        pass
+    if hasattr(o, "__fspath__"):
+        return os.fspath(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def not_implemented(command: str) -> NoReturn:
+    fail(f"`rpg {command}` is not implemented yet in this version", EXIT_INPUT)
