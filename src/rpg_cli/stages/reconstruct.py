@@ -1,0 +1,327 @@
+"""2. reconstruct: the visible geometry S in the canonical cube [-1,1]³ with per-point confidence C and
+the cameras (method.md §4).
+
+- CA-VGGT (the paper's model, rpg-tiny's): point maps, depth, cameras and confidence already in the
+  object-canonical cube.
+- VGGT-1B: first-camera frame, arbitrary scale → canonicalised (up from the mean camera up vector,
+  bounding box into the cube); with `--align anchor-icp` the cloud is then aligned by scaled ICP to an
+  anchor shape generated from the run's random noise on the reference view (best of 4 yaw starts),
+  and the cameras follow the cloud.
+- `--gt-cameras`: the cameras of `transforms.json` (dataset frame → canonical, §6) replace the
+  predicted ones; `--gt-points` (bench upper bound): the GT mesh's visible surface replaces the points.
+
+Points come from depth + cameras (default) or the point head; pixels outside the masks and the
+lowest-confidence percentile are dropped. Normals from each view's point map, oriented to its camera.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from rpg_cli.cache import Artifact, atomic_write_bytes, file_digest
+from rpg_cli.errors import InputError
+from rpg_cli.stages.common import StageContext, StageOutput
+from rpg_cli.stages.model_configs import recon_config
+
+
+def inputs(p) -> tuple[str, ...]:
+    return ("segment",) if p.images else ()
+
+
+def params(p, ctx: StageContext) -> dict[str, Any]:
+    if p.cloud is not None:
+        own = {"cloud": file_digest(p.cloud), "normalize": p.normalize_cloud, "pca_k": 16}
+        if p.cloud_conf:
+            own["cloud_conf"] = file_digest(p.cloud_conf)
+        if p.gt_cameras:
+            own["gt_cameras"] = file_digest(p.gt_cameras)
+            own["view_files"] = [Path(f).name for f in p.images]
+        return own
+    own: dict[str, Any] = {"points_from": p.points_from, "conf_drop_percentile": p.conf_drop_percentile}
+    if p.gt_points:
+        own["gt_points"] = file_digest(p.gt_points)
+        own["gt_points_samples"] = 100_000
+    else:
+        own["kind"] = recon_config(ctx).kind
+        own["align"] = p.align
+        if p.align == "anchor-icp":
+            own.update(anchor_seed=p.seed, anchor_steps=p.steps, anchor_guidance=p.guidance, cond_view=p.cond_view)
+    if p.gt_cameras or p.gt_points:
+        cams = p.gt_cameras or str(Path(p.images[0]).parent / "transforms.json")
+        own["gt_cameras"] = file_digest(cams)
+        own["view_files"] = [Path(f).name for f in p.images]
+    return own
+
+
+def weights(p, ctx: StageContext) -> dict[str, str]:
+    w = {}
+    if p.cloud is not None:
+        return w
+    if not p.gt_points:
+        w["recon"] = ctx.identity("recon")
+    if p.align == "anchor-icp" and not p.gt_points:
+        w["shape"] = ctx.identity("shape")
+    return w
+
+
+def box_affine(box, out_w: int, out_h: int) -> torch.Tensor:
+    """3×3 map from original pixels to the output image of a crop box `[x0, y0, x1, y1]`."""
+    x0, y0, x1, y1 = (float(b) for b in box)
+    sx, sy = out_w / (x1 - x0), out_h / (y1 - y0)
+    return torch.tensor([[sx, 0.0, -x0 * sx], [0.0, sy, -y0 * sy], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def _to44(w2c: torch.Tensor) -> torch.Tensor:
+    if w2c.shape[-2:] == (4, 4):
+        return w2c
+    bottom = torch.zeros(*w2c.shape[:-2], 1, 4, dtype=w2c.dtype)
+    bottom[..., 0, 3] = 1
+    return torch.cat([w2c, bottom], dim=-2)
+
+
+def _gt_cameras(p, seg: Artifact) -> tuple[torch.Tensor, torch.Tensor]:
+    """Canonical-frame w2c [V,4,4] and recon-image intrinsics [V,3,3] from the dataset's transforms.json."""
+    from rpg_cli.geometry.cameras import dataset_cameras_to_canonical, load_transforms
+
+    path = p.gt_cameras or str(Path(p.images[0]).parent / "transforms.json")
+    cams = load_transforms(path)
+    by_name = {Path(f).name: i for i, f in enumerate(cams.files)}
+    idx = []
+    for f in p.images:
+        name = Path(f).name
+        if name not in by_name:
+            raise InputError(f"{path}: has no frame for image {name}")
+        idx.append(by_name[name])
+    w2c = cams.w2c[idx].double()
+    K = cams.intrinsics[idx].double()
+    w2c_can, _ = dataset_cameras_to_canonical(w2c, ref_index=0)
+    boxes = seg["recon_boxes"]
+    H, W = seg["recon_images"].shape[-2:]
+    K_recon = torch.stack([box_affine(boxes[i], W, H) @ K[i] for i in range(len(idx))])
+    return _to44(w2c_can.double()), K_recon
+
+
+def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, Any]) -> StageOutput:
+    p = ctx.params
+    if p.cloud is not None:
+        return _run_cloud(ctx, inputs.get("segment"), params)
+    seg = inputs["segment"]
+    if p.gt_points:
+        return _run_gt_points(ctx, seg, params)
+    from rpg_cli.geometry.normals import point_map_normals
+    from rpg_cli.geometry.unproject import depth_to_world_points, select_points
+    from rpg_cli.models.vggt.pose_enc import pose_encoding_to_extri_intri
+
+    model = ctx.recon_model()
+    images = torch.from_numpy(np.asarray(seg["recon_images"], np.float32))
+    masks = torch.from_numpy(np.asarray(seg["recon_masks"], bool))
+    V, _, H, W = images.shape
+    with torch.no_grad():
+        out = model(images.to(ctx.device))
+    extr, intr = pose_encoding_to_extri_intri(out["pose_enc"].float().cpu(), (H, W))
+    w2c, K = _to44(extr[0].double()), intr[0].double()
+    depth = out["depth"][0, ..., 0].float().cpu()
+    depth_conf = out["depth_conf"][0].float().cpu()
+    if params["points_from"] == "depth":
+        world = depth_to_world_points(depth, w2c[:, :3].float(), K.float())
+        conf_map = depth_conf
+    else:
+        world = out["world_points"][0].float().cpu()
+        conf_map = out["world_points_conf"][0].float().cpu()
+    normals_map = point_map_normals(world, w2c.float())
+    pts, conf, view, pix = select_points(world, conf_map, masks, drop_percentile=params["conf_drop_percentile"])
+    if pts.shape[0] < 16:
+        raise InputError(f"{p.images[0]}: the reconstruction kept only {pts.shape[0]} points; check the masks (--masks)")
+    pix = pix.long()
+    nrm = normals_map[view, pix[:, 1], pix[:, 0]]
+    col = images.permute(0, 2, 3, 1)[view, pix[:, 1], pix[:, 0]]
+    if p.gt_cameras:
+        w2c, K = _gt_cameras(p, seg)
+    similarity = torch.eye(4, dtype=torch.float64)
+    if params["kind"] == "vggt":
+        from rpg_cli.geometry.canonicalize import canonicalize_vggt
+
+        pts, w2c, S = canonicalize_vggt(pts, w2c)
+        similarity = torch.as_tensor(S, dtype=torch.float64) @ similarity
+        nrm = _rotate_normals(nrm, similarity)
+        if params["align"] == "anchor-icp":
+            S2 = _align_to_anchor(ctx, seg, pts, w2c, K)
+            pts = _apply(S2, pts)
+            nrm = _rotate_normals(nrm, S2)
+            w2c = _cameras_follow(w2c, S2)
+            similarity = S2 @ similarity
+    return StageOutput(
+        arrays={
+            "points": pts.numpy().astype(np.float32),
+            "conf": conf.numpy().astype(np.float32),
+            "normals": torch.nn.functional.normalize(nrm, dim=-1).numpy().astype(np.float32),
+            "colors": col.numpy().astype(np.float32),
+            "view_index": view.numpy().astype(np.int64),
+            "w2c": w2c.numpy().astype(np.float64),
+            "intrinsics": K.numpy().astype(np.float64),
+            "depth": depth.numpy().astype(np.float32),
+            "depth_conf": depth_conf.numpy().astype(np.float32),
+            "world_points": world.numpy().astype(np.float32),
+            "similarity": similarity.numpy(),
+        },
+        meta={"kind": params["kind"], "points": int(pts.shape[0]), "canonical": "cube"},
+    )
+
+
+def _apply(S: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    S = torch.as_tensor(S, dtype=torch.float64)
+    return (pts.double() @ S[:3, :3].T + S[:3, 3]).float()
+
+
+def _rotate_normals(n: torch.Tensor, S: torch.Tensor) -> torch.Tensor:
+    R = torch.as_tensor(S, dtype=torch.float64)[:3, :3]
+    R = R / torch.linalg.det(R).abs() ** (1 / 3)
+    return torch.nn.functional.normalize((n.double() @ R.T).float(), dim=-1)
+
+
+def _cameras_follow(w2c: torch.Tensor, S: torch.Tensor) -> torch.Tensor:
+    from rpg_cli.geometry.cameras import transform_cameras
+
+    return _to44(torch.as_tensor(transform_cameras(w2c, torch.as_tensor(S, dtype=torch.float64)), dtype=torch.float64))
+
+
+def _align_to_anchor(ctx: StageContext, seg: Artifact, pts: torch.Tensor, w2c, K) -> torch.Tensor:
+    """VGGT + ICP: a single-view sample from the run's noise R on the reference view is the anchor."""
+    from rpg_cli.geometry.icp import align_multistart
+    from rpg_cli.stages.generation import decode_mesh_points, generate_single_view
+
+    z = generate_single_view(ctx, seg)
+    anchor = decode_mesh_points(ctx, z, n=20_000)
+    S, _err = align_multistart(pts.numpy(), anchor, yaw_starts=4)
+    return torch.as_tensor(np.asarray(S), dtype=torch.float64)
+
+
+def _run_gt_points(ctx: StageContext, seg: Artifact, params: Mapping[str, Any]) -> StageOutput:
+    """The paper's upper bound: area-uniform GT samples visible from ≥ 1 chosen view (first hit within
+    1e-3), confidence = number of views that see it; GT cameras (method.md §6)."""
+    from rpg_cli.geometry.cameras import DATASET_TO_CANONICAL, canonical_yaw_rotation
+    from rpg_cli.io.mesh import load_mesh
+    from rpg_cli.metrics.sampling import sample_surface
+    from rpg_cli.stages.visibility import visible_counts
+
+    p = ctx.params
+    w2c, K = _gt_cameras(p, seg)
+    v, f = load_mesh(p.gt_points)
+    # dataset mesh.ply: Y-up in [-0.5, 0.5] → canonical ×2, then the reference view's yaw rotation
+    v = np.asarray(v, np.float64) * 2.0
+    from rpg_cli.geometry.cameras import load_transforms
+
+    cams = load_transforms(p.gt_cameras or str(Path(p.images[0]).parent / "transforms.json"))
+    by_name = {Path(fn).name: i for i, fn in enumerate(cams.files)}
+    ref = cams.w2c[by_name[Path(p.images[0]).name]].double()
+    c0_world = torch.linalg.inv(ref)[:3, 3]
+    c0 = (torch.as_tensor(DATASET_TO_CANONICAL, dtype=torch.float64)[:3, :3] @ c0_world)
+    R = torch.as_tensor(canonical_yaw_rotation(c0), dtype=torch.float64)
+    v = v @ R.numpy().T
+    pts, fidx = sample_surface(v, np.asarray(f), n=params["gt_points_samples"], seed=0)
+    H, W = seg["recon_images"].shape[-2:]
+    counts = visible_counts(v, np.asarray(f), pts, w2c.numpy(), K.numpy(), W, H, tol=1e-3)
+    keep = counts > 0
+    if keep.sum() < 16:
+        raise InputError(f"{p.gt_points}: fewer than 16 GT samples are visible from the chosen views")
+    tri = v[np.asarray(f)[fidx[keep]]]
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
+    return StageOutput(
+        arrays={
+            "points": pts[keep].astype(np.float32),
+            "conf": counts[keep].astype(np.float32),
+            "normals": nrm.astype(np.float32),
+            "colors": np.full((int(keep.sum()), 3), 0.7, np.float32),
+            "view_index": np.zeros(int(keep.sum()), np.int64),
+            "w2c": w2c.numpy(),
+            "intrinsics": K.numpy(),
+            "similarity": np.eye(4),
+        },
+        meta={"kind": "gt-points", "points": int(keep.sum())},
+    )
+
+
+def write_cameras_json(path: Path, rec: Artifact, params) -> None:
+    """The predicted cameras as a `transforms.json` in the dataset convention (Z-up world in
+    [-0.5, 0.5], Blender camera-to-world), so the dataset loader reads them back."""
+    from rpg_cli.geometry.cameras import DATASET_TO_CANONICAL
+
+    w2c = torch.as_tensor(rec["w2c"], dtype=torch.float64)
+    K = torch.as_tensor(rec["intrinsics"], dtype=torch.float64)
+    H, W = rec["depth"].shape[-2:] if "depth" in rec else (518, 518)
+    D = torch.as_tensor(DATASET_TO_CANONICAL, dtype=torch.float64)  # dataset world → canonical
+    flip = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
+    frames = []
+    for i, f in enumerate(params.images):
+        # canonical w2c → dataset-world w2c: x_can = D x_world ⇒ w2c_world = w2c_can · D (with scale)
+        w2c_world = _to44(w2c[i]) @ D
+        s = torch.linalg.norm(w2c_world[:3, :3], dim=1).mean()
+        w2c_world[:3, :] = w2c_world[:3, :] / s
+        c2w_gl = torch.linalg.inv(w2c_world) @ flip
+        fov = 2 * float(torch.atan(W / (2 * K[i, 0, 0])))
+        frames.append({"file_path": Path(f).name, "camera_angle_x": fov, "transform_matrix": c2w_gl.tolist()})
+    doc = {"frames": frames, "aabb": [[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], "note": "predicted by rpg; intrinsics for the reconstruction input"}
+    atomic_write_bytes(Path(path), json.dumps(doc, indent=1).encode())
+
+
+def _run_cloud(ctx: StageContext, seg: Artifact | None, params: Mapping[str, Any]) -> StageOutput:
+    """`rpg invert`: the user's cloud (canonical cube unless `--normalize`), its confidence (PLY
+    property or `--conf`, else 1) and normals (from the file, else PCA over 16 neighbours, oriented
+    away from the centroid); cameras from a `transforms.json` beside the images, if any."""
+    from rpg_cli.geometry.normals import pca_normals
+    from rpg_cli.io.pointcloud import load_point_cloud
+
+    p = ctx.params
+    pc = load_point_cloud(p.cloud)
+    pts = torch.as_tensor(np.asarray(pc.points, np.float32))
+    if pts.shape[0] < 16:
+        raise InputError(f"{p.cloud}: needs at least 16 points, has {pts.shape[0]}")
+    similarity = torch.eye(4, dtype=torch.float64)
+    if params["normalize"]:
+        from rpg_cli.geometry.icp import normalize_to_cube
+
+        _, S = normalize_to_cube(pts.numpy())
+        similarity = torch.as_tensor(np.asarray(S), dtype=torch.float64)
+        pts = _apply(similarity, pts)
+    elif float(pts.abs().max()) > 1.05:
+        raise InputError(f"{p.cloud}: points reach {float(pts.abs().max()):.3g}, outside the canonical cube [-1, 1]; pass --normalize")
+    if pc.confidence is not None:
+        conf = torch.as_tensor(np.asarray(pc.confidence, np.float32))
+    elif p.cloud_conf:
+        conf = torch.as_tensor(_load_conf(p.cloud_conf, pts.shape[0]))
+    else:
+        conf = torch.ones(pts.shape[0])
+    if pc.normals is not None:
+        nrm = _rotate_normals(torch.as_tensor(np.asarray(pc.normals, np.float32)), similarity)
+    else:
+        nrm = torch.as_tensor(np.asarray(pca_normals(pts, k=params["pca_k"]), np.float32))
+    arrays = {
+        "points": pts.numpy().astype(np.float32),
+        "conf": conf.numpy().astype(np.float32),
+        "normals": torch.nn.functional.normalize(nrm, dim=-1).numpy().astype(np.float32),
+        "colors": (np.asarray(pc.colors, np.float32) if pc.colors is not None else np.full((pts.shape[0], 3), 0.7, np.float32)),
+        "similarity": similarity.numpy(),
+    }
+    if seg is not None and p.gt_cameras:
+        w2c, K = _gt_cameras(p, seg)
+        arrays.update(w2c=w2c.numpy(), intrinsics=K.numpy())
+    return StageOutput(arrays=arrays, meta={"kind": "user-cloud", "points": int(pts.shape[0])})
+
+
+def _load_conf(path: str, n: int) -> np.ndarray:
+    try:
+        c = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: cannot read confidence ({e})") from None
+    c = np.asarray(c, np.float32).reshape(-1)
+    if c.shape[0] != n:
+        raise InputError(f"{path}: confidence has {c.shape[0]} values for {n} points")
+    if not np.isfinite(c).all() or (c < 0).any():
+        raise InputError(f"{path}: confidence must be finite and non-negative")
+    return c
