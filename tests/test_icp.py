@@ -123,9 +123,9 @@ def test_multistart_full_rotation_group(shape_samples):
     # tipped over (90° about x), not recoverable by yaw starts alone
     S_true = _similarity(1.0, _rot([1, 0, 0], np.pi / 2) @ _rot([0, 1, 0], 0.3), [0, 0, 0])
     src = apply_similarity(S_true, a)
-    S24, err24 = align_multistart(src, b, yaw_starts=24, max_points=1500, iters=15, refine_points=5000)
+    S24, err24 = align_multistart(src, b, yaw_starts=24, max_points=1000, iters=15, refine_points=3000)
     assert np.allclose(S24 @ S_true, np.eye(4), atol=2e-2)
-    _, err4 = align_multistart(src, b, yaw_starts=4, max_points=1500, iters=15, refine_points=5000)
+    _, err4 = align_multistart(src, b, yaw_starts=4, max_points=1000, iters=15, refine_points=3000)
     assert err24 < err4
 
 
@@ -135,3 +135,15 @@ def test_multistart_deterministic(shape_samples):
     S1, e1 = align_multistart(src, b, seed=5, max_points=1000, refine_points=2000)
     S2, e2 = align_multistart(src, b, seed=5, max_points=1000, refine_points=2000)
     assert np.array_equal(S1, S2) and e1 == e2
+
+
+def test_one_sided_icp_on_partial_source(shape_samples):
+    # a partial scan (only the x < 0.2 part) registers onto the full shape with one-sided, trimmed ICP
+    _, _, a, b = shape_samples
+    part = a[a[:, 0] < 0.2]
+    S_true = _similarity(1.2, _rot([0, 1, 0], 0.15), [0.05, 0.0, -0.05])
+    tgt = apply_similarity(S_true, b)
+    S, _ = scaled_icp(part, tgt, init=np.eye(4), iters=60, symmetric=False, trim=0.9)
+    assert np.allclose(S, S_true, atol=3e-2)
+    with pytest.raises(InputError, match="trim"):
+        scaled_icp(part, tgt, trim=0.0)

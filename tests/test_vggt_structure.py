@@ -12,7 +12,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from rpg_cli.errors import InputError, WeightsError
-from rpg_cli.models.vggt import VGGT, from_pretrained, preprocess_images, save_pretrained
+from rpg_cli.models.vggt import VGGT, from_pretrained, preprocess_images, save_pretrained, weights_identity
 from rpg_cli.models.vggt.pose_enc import extri_intri_to_pose_encoding, mat_to_quat, pose_encoding_to_extri_intri
 
 
@@ -77,7 +77,7 @@ def tiny_model():
 
 @pytest.mark.parametrize("fmt", ["safetensors", "pt"])
 def test_save_and_load_official_layout(tiny_model, tmp_path, fmt):
-    path = save_pretrained(tiny_model, tmp_path, _tiny_config(), fmt=fmt)
+    path = save_pretrained(tiny_model, tmp_path, fmt=fmt)  # the config it was built from
     assert path.name == ("model.safetensors" if fmt == "safetensors" else "model.pt")
     # an official checkpoint also carries track_head.* tensors: they are ignored
     if fmt == "pt":
@@ -92,7 +92,7 @@ def test_save_and_load_official_layout(tiny_model, tmp_path, fmt):
     got = loaded.state_dict()
     assert set(got) == set(ref)
     assert all(torch.equal(got[k], ref[k]) for k in ref)
-    assert loaded.weights_identity == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert loaded.weights_identity == hashlib.sha256(path.read_bytes()).hexdigest() == weights_identity(tmp_path)
     gold = load_file(str(REF / "golden" / "vggt_tiny.safetensors"))
     with torch.no_grad():
         out = loaded(gold["input.a.images"])
@@ -131,6 +131,8 @@ def test_loading_errors(tiny_model, tmp_path):
     with pytest.raises(WeightsError, match="cannot be read"):
         from_pretrained(tmp_path)
     assert issubclass(WeightsError, InputError)
+    with pytest.raises(InputError, match="multiple of the patch size"):
+        tiny_model(torch.rand(1, 3, 50, 56))
 
 
 def _random_rotations(n: int, seed: int) -> torch.Tensor:
@@ -197,3 +199,28 @@ def test_preprocess_crop_and_pad_boxes():
         preprocess_images([torch.rand(10, 10)])
     with pytest.raises(InputError, match="mode"):
         preprocess_images([land], mode="squash")
+
+
+def test_aggregator_patch_embed_kinds():
+    from rpg_cli.models.vggt.aggregator import Aggregator
+
+    agg = Aggregator(img_size=28, embed_dim=32, depth=2, num_heads=2, patch_embed="conv").eval()
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        agg.camera_token.copy_(torch.randn(agg.camera_token.shape, generator=g))
+        agg.register_token.copy_(torch.randn(agg.register_token.shape, generator=g))
+    assert "patch_embed.proj.weight" in agg.state_dict() and "patch_embed.cls_token" not in agg.state_dict()
+    with torch.no_grad():
+        tokens, start = agg(torch.rand(1, 3, 3, 28, 42))
+    assert start == 5 and len(tokens) == 2 and tokens[1].shape == (1, 3, 5 + 2 * 3, 64)
+    # frame 0 gets special-token slot 0, the other frames slot 1: identical inputs, different outputs
+    with torch.no_grad():
+        same, _ = agg(torch.rand(1, 1, 3, 28, 28).expand(1, 3, 3, 28, 28))
+    assert not torch.allclose(same[1][0, 0], same[1][0, 1]) and torch.allclose(same[1][0, 1], same[1][0, 2], atol=1e-6)
+    with torch.device("meta"):
+        small = Aggregator(img_size=518, embed_dim=384, depth=2, num_heads=6, patch_embed="dinov2_vits14_reg")
+        giant = Aggregator(img_size=518, embed_dim=1536, depth=2, num_heads=24, patch_embed="dinov2_vitg2_reg")
+    assert len(small.patch_embed.blocks) == 12 and small.patch_embed.pos_embed.shape == (1, 1370, 384)
+    assert "patch_embed.blocks.39.mlp.w12.weight" in giant.state_dict()
+    with pytest.raises(ValueError, match="patch_embed"):
+        Aggregator(embed_dim=384, depth=2, num_heads=6, patch_embed="dinov2_vitl14_reg")  # width mismatch

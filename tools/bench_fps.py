@@ -58,7 +58,7 @@ def main() -> None:
                 out.append(i)
             return np.array(out)
 
-        rows.insert(1, ("plain torch loop (reference)", *_best(torch_loop, args.repeats), ref))
+        rows.insert(1, ("plain torch loop (allocating, 1 run)", *_best(torch_loop, 1), ref))
         try:
             import fpsample
 

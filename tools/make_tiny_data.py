@@ -88,7 +88,7 @@ def train_cameras(n: int, size: int, rng: np.random.Generator) -> tuple[np.ndarr
         # the object (radius ~1.7 at most) must fill the frame: the paper's distance with its FOV
         f = 0.5 * size / math.tan(0.5 * fov)
         # rescale distance so the object stays in view for wide and narrow FOVs alike
-        dist = 1.9 / math.tan(0.5 * fov)
+        dist = 1.45 / math.tan(0.5 * fov)
         c = c / np.linalg.norm(c) * dist
         K = np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]])
         Ks.append(K)
@@ -157,17 +157,66 @@ def raster_mesh(verts: np.ndarray, faces: np.ndarray, colors: np.ndarray, K: np.
     return (rgba.reshape(size, size, 4) * 255).round().astype(np.uint8), d.reshape(size, size).astype(np.float32)
 
 
-def shape_views(seed: int, n_views: int, size: int, mesh_res: int = 64) -> dict[str, np.ndarray]:
+def splat_points(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, K: np.ndarray, w2c: np.ndarray,
+                 size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Z-buffer splatting of dense surface samples (2x2 pixel footprint) with Lambert shading.
+
+    `points, normals, colors [N, 3]` -> rgba [H, W, 4] uint8 (white background, alpha = coverage),
+    depth [H, W] float32 (camera z of the nearest sample, 0 = background)."""
+    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = cam[:, 2]
+    u = cam[:, 0] / z * K[0, 0] + K[0, 2]
+    v = cam[:, 1] / z * K[1, 1] + K[1, 2]
+    n_cam = normals @ w2c[:3, :3].T
+    light = np.array([0.3, -0.5, -0.8])
+    light /= np.linalg.norm(light)
+    shade = 0.35 + 0.65 * np.clip(n_cam @ light, 0, 1)
+    col = colors * shade[:, None]
+    u0 = np.floor(u - 0.5).astype(np.int64)
+    v0 = np.floor(v - 0.5).astype(np.int64)
+    depth = np.full(size * size, np.inf)
+    pix_all, z_all, i_all = [], [], []
+    for du in (0, 1):
+        for dv in (0, 1):
+            uu, vv = u0 + du, v0 + dv
+            ok = (uu >= 0) & (uu < size) & (vv >= 0) & (vv < size) & (z > 0)
+            pix_all.append(vv[ok] * size + uu[ok])
+            z_all.append(z[ok])
+            i_all.append(np.flatnonzero(ok))
+    pix, zz, ii = np.concatenate(pix_all), np.concatenate(z_all), np.concatenate(i_all)
+    order = np.lexsort((zz, pix))  # by pixel, nearest first
+    pix, zz, ii = pix[order], zz[order], ii[order]
+    first = np.ones(pix.shape[0], bool)
+    first[1:] = pix[1:] != pix[:-1]
+    depth[pix[first]] = zz[first]
+    rgb = np.ones((size * size, 3))
+    rgb[pix[first]] = col[ii[first]]
+    mask = np.isfinite(depth)
+    rgba = np.concatenate([rgb, mask[:, None].astype(float)], 1)
+    d = np.where(mask, depth, 0.0)
+    return (rgba.reshape(size, size, 4) * 255).round().astype(np.uint8), d.reshape(size, size).astype(np.float32)
+
+
+def shape_views(seed: int, n_views: int, size: int, mesh_res: int = 64, n_points: int = 80_000) -> dict[str, np.ndarray]:
     cat = CATEGORIES[seed % len(CATEGORIES)]
     shape = make_shape(cat, seed)
     v, f = shape.mesh(mesh_res)
-    colors = shape.vertex_colors(v).numpy()
+    pts, nrm = sample_mesh_surface(v, f, n_points, seed=seed)
+    colors = shape.vertex_colors(pts).numpy()
     rng = np.random.default_rng(seed + 991)
     K, w2c = train_cameras(n_views, size, rng)
     rgbas, depths = [], []
-    vn, fn = v.numpy().astype(np.float64), f.numpy()
+    pn, nn_ = pts.numpy().astype(np.float64), nrm.numpy().astype(np.float64)
     for i in range(n_views):
-        rgba, d = raster_mesh(vn, fn, colors, K[i].astype(np.float64), w2c[i].astype(np.float64), size)
+        Ki = K[i].astype(np.float64)
+        # zoom (principal point stays at the image centre, as VGGT's pose encoding assumes) so the object's
+        # projection spans 85 % of the image from the centre outwards
+        cam = pn @ w2c[i, :3, :3].T.astype(np.float64) + w2c[i, :3, 3]
+        ext = np.abs(cam[:, :2] / cam[:, 2:3]).max()
+        f = 0.85 * (size / 2) / ext
+        Ki[0, 0] = Ki[1, 1] = f
+        K[i] = Ki
+        rgba, d = splat_points(pn, nn_, colors, Ki, w2c[i].astype(np.float64), size)
         rgbas.append(rgba)
         depths.append(d)
     return dict(rgba=np.stack(rgbas), depth=np.stack(depths).astype(np.float16), K=K, w2c=w2c,

@@ -27,12 +27,12 @@ SDF_SCALE = 10.0
 signed distance in units of 0.1, truncated at +-0.1 canonical units."""
 
 VAE_PARAMS: dict = dict(
-    num_latents=256, embed_dim=16, width=96, heads=4, num_decoder_layers=2, num_encoder_layers=1,
-    pc_size=2048, pc_sharpedge_size=0, point_feats=4, downsample_ratio=8, geo_decoder_downsample_ratio=1,
+    num_latents=128, embed_dim=16, width=64, heads=4, num_decoder_layers=2, num_encoder_layers=1,
+    pc_size=1024, pc_sharpedge_size=0, point_feats=4, downsample_ratio=8, geo_decoder_downsample_ratio=1,
     geo_decoder_mlp_expand_ratio=4, geo_decoder_ln_post=True, num_freqs=8, include_pi=False, qkv_bias=False,
     qk_norm=True, label_type="binary", drop_path_rate=0.0, scale_factor=1.0, use_ln_post=True,
 )
-"""ShapeVAE-tiny: 256 tokens (128 encoded + 128 Noise-Pad in the pipeline) x 16 channels, width 96."""
+"""ShapeVAE-tiny: 128 tokens (64 encoded + 64 Noise-Pad in the pipeline) x 16 channels, width 64, 1024 points."""
 
 
 def log(path: Path, msg: str) -> None:

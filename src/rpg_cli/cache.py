@@ -44,6 +44,8 @@ HEADER_KEY = "__header__"
 _NAME_RE = re.compile(r"^(\d\d)_([a-z_]+)\.([0-9a-f]{12})\.npz$")
 
 Warn = Callable[[str], None]
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
 def _canonical_json(obj: Any) -> str:
@@ -131,6 +133,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

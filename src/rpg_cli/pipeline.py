@@ -261,7 +261,8 @@ def run_pipeline(
             own = module.params(params, ctx)
             inputs = {n: keys[n] for n in input_names}
             weights = module.weights(params, ctx)
-            key = cache_key(name, own, inputs, weights)
+            # a stage's code version is part of its key: a fixed bug never reuses the old result
+            key = cache_key(name, {**own, "_v": getattr(module, "VERSION", 1)}, inputs, weights)
             keys[name] = key
             t0 = time.perf_counter()
             art = None if forcing else wd.load(index, name, key)

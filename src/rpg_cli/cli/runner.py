@@ -129,11 +129,12 @@ def execute(
     outputs: dict[str, str] = {}
     arts = result.artifacts
     if output is not None and "extract" in arts:
-        from rpg_cli.io.mesh import save_mesh
+        from rpg_cli.cache import atomic_write_bytes
+        from rpg_cli.io.mesh import mesh_bytes
 
         v = np.asarray(arts["extract"]["vertices"], np.float32)
         f = np.asarray(arts["extract"]["faces"], np.int64)
-        save_mesh(output, v, f, file_type=fmt)
+        atomic_write_bytes(output, mesh_bytes(v, f, fmt))
         outputs["mesh"] = str(output)
     if save_points is not None and "reconstruct" in arts:
         from rpg_cli.io.pointcloud import PointCloud, save_point_cloud

@@ -295,13 +295,13 @@ def table(P: _P) -> list[Part]:
 
 def bench(P: _P) -> list[Part]:
     w, d, h = P.u(1.0, 1.8), P.u(0.3, 0.45), P.u(0.4, 0.5)
-    n = P.i(1, 5)
-    gap = 0.02 if n > 1 else 0.0
+    n = min(P.i(1, 5), int((d + 0.05) / (0.07 + 0.05)))  # slats at least 0.07 wide
+    gap = 0.05 if n > 1 else 0.0
     sw = (d - gap * (n - 1)) / n
     parts: list[Part] = []
     for k in range(n):
         z = -d / 2 + sw / 2 + k * (sw + gap)
-        parts.append((S.box([w / 2, 0.025, sw / 2]).translate([0, h, z]), P.c(0)))
+        parts.append((S.box([w / 2, 0.03, sw / 2]).translate([0, h, z]), P.c(0)))
     if P.p(0.5):
         for sx in (-1, 1):
             parts.append((S.box([0.03, h / 2, d / 2]).translate([sx * (w / 2 - 0.08), h / 2, 0]), P.c(1)))

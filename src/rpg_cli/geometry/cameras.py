@@ -141,7 +141,9 @@ def transform_cameras(w2c: torch.Tensor, similarity: torch.Tensor) -> torch.Tens
     return out if w2c.shape[-2] == 4 else out[..., :3, :]
 
 
-def dataset_cameras_to_canonical(w2c: torch.Tensor, ref_index: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+def dataset_cameras_to_canonical(
+    w2c: torch.Tensor, ref_index: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """w2c [V, 3|4, 4] in the dataset's Z-up world -> (w2c' [V, same], S_world_to_canonical [4, 4]).
 
     S = [rot_Y(−k·90°) | 0] · DATASET_TO_CANONICAL with k from the reference camera (method.md §4);
@@ -188,7 +190,9 @@ def _image_size(path: Path) -> tuple[int, int]:
         raise InputError(f"{path}: cannot read image size ({e})") from None
 
 
-def load_transforms(path: str | Path, width: int | None = None, height: int | None = None) -> DatasetCameras:
+def load_transforms(
+    path: str | Path, width: int | None = None, height: int | None = None
+) -> DatasetCameras:
     """`transforms.json` (or the folder holding it) -> DatasetCameras.
 
     Each frame's `transform_matrix` is a Blender/OpenGL camera-to-world (Z-up world); `camera_angle_x`
@@ -220,7 +224,7 @@ def load_transforms(path: str | Path, width: int | None = None, height: int | No
         f = p.parent / fp
         if not f.suffix and not f.exists() and f.with_suffix(".png").exists():
             f = f.with_suffix(".png")
-        files.append(str(f))
+        files.append(str(f.resolve()))
         c2ws.append(m)
         fovs.append(fov)
     if width is None or height is None:
@@ -237,7 +241,9 @@ def load_transforms(path: str | Path, width: int | None = None, height: int | No
     return DatasetCameras(files, w2c, k, int(width), int(height), aabb, scale, offset)
 
 
-def project_points(points: torch.Tensor, intrinsics: torch.Tensor, w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def project_points(
+    points: torch.Tensor, intrinsics: torch.Tensor, w2c: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """[N, 3] world points, K [3, 3], w2c [3|4, 4] -> (uv [N, 2] pixel coordinates, depth [N])."""
     check_shape(points, "[N, 3]", "points")
     check_shape(intrinsics, "[3, 3]", "intrinsics")

@@ -11,7 +11,6 @@ import math
 
 import torch
 
-from rpg_cli.checks import check_shape
 from rpg_cli.errors import InputError
 from rpg_cli.geometry.cameras import camera_centers, transform_cameras
 from rpg_cli.geometry.unproject import _percentile, _w2c_4x4

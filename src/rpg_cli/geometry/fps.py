@@ -163,7 +163,10 @@ def farthest_point_sample(
         m = bmax[b]
         row = d[b]
         if np.count_nonzero(bmax == m) == 1:
-            i = int(orig[b, int(row.argmax())]) if np.count_nonzero(row == m) == 1 else int(orig[b][row == m].min())
+            if np.count_nonzero(row == m) == 1:
+                i = int(orig[b, int(row.argmax())])
+            else:  # ties inside the block
+                i = int(orig[b][row == m].min())
         else:  # ties across blocks: lowest original index wins
             cand = np.flatnonzero(bmax == m)
             i = int(orig[cand][d[cand] == m].min())

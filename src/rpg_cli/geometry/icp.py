@@ -223,7 +223,7 @@ def scaled_icp(
 
     Args:
         source: `[N, 3]` points to move.
-        target: `[M, 3]` points to reach (its KD-tree is built once).
+        target: `[M, 3]` points to reach (its KD-tree, and the source's, are built once).
         init: `[4, 4]` starting similarity (identity when None).
         iters: at most this many Umeyama updates.
         tol: stop when one update lowers the rms by less than this.
@@ -239,18 +239,14 @@ def scaled_icp(
     Returns:
         `S [4, 4]` (apply with `apply_similarity(S, source)`) and the rms correspondence distance under S.
     """
-    res = _scaled_icp(source, target, init, iters, tol, trim, symmetric, with_scale)
-    return res.S, res.rms
-
-
-def _scaled_icp(source, target, init, iters, tol, trim, symmetric, with_scale) -> IcpResult:
     src = _points(source, "source")
     tgt = _points(target, "target")
     if not 0 < trim <= 1:
         raise InputError(f"trim: must be in (0, 1], got {trim}")
     S0 = np.eye(4) if init is None else np.asarray(init, dtype=np.float64)
     check_shape(S0, "[4, 4]", "init")
-    return _icp(_Matcher(src, tgt, symmetric, trim), S0, iters, tol, with_scale)
+    res = _icp(_Matcher(src, tgt, symmetric, trim), S0, iters, tol, with_scale)
+    return res.S, res.rms
 
 
 def _subsample(points: np.ndarray, n: int, seed: int) -> np.ndarray:

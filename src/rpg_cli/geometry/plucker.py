@@ -14,7 +14,10 @@ from rpg_cli.geometry.cameras import _as_4x4
 
 
 def ray_map(intrinsics: torch.Tensor, w2c: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """K [V, 3, 3], w2c [V, 3|4, 4] -> [V, H, W, 6] float32 Plücker rays (d, o × d), d unit length."""
+    """K [V, 3, 3], w2c [V, 3|4, 4] -> [V, H, W, 6] float32 Plücker rays (d, o × d), d unit length.
+
+    [v, row, col] is the ray through pixel centre (col + 0.5, row + 0.5), on w2c's device.
+    """
     if intrinsics.dim() != 3 or tuple(intrinsics.shape[1:]) != (3, 3):
         raise InputError(f"intrinsics must have shape [V, 3, 3], got {list(intrinsics.shape)}")
     m4 = _as_4x4(w2c, "w2c").to(torch.float32)
@@ -23,10 +26,9 @@ def ray_map(intrinsics: torch.Tensor, w2c: torch.Tensor, height: int, width: int
     h, w = int(height), int(width)
     if h < 1 or w < 1:
         raise InputError(f"image size: must be positive, got {width}x{height}")
-    k = intrinsics.to(torch.float32)
-    vv, uu = torch.meshgrid(
-        torch.arange(h, dtype=torch.float32) + 0.5, torch.arange(w, dtype=torch.float32) + 0.5, indexing="ij"
-    )
+    k = intrinsics.to(device=m4.device, dtype=torch.float32)
+    ar = dict(dtype=torch.float32, device=m4.device)
+    vv, uu = torch.meshgrid(torch.arange(h, **ar) + 0.5, torch.arange(w, **ar) + 0.5, indexing="ij")
     pix = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1)  # [H, W, 3]
     r, t = m4[:, :3, :3], m4[:, :3, 3]
     d_cam = torch.einsum("vij,hwj->vhwi", torch.linalg.inv(k), pix)

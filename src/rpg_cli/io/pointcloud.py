@@ -58,7 +58,9 @@ def validate_point_cloud(pc: PointCloud, name: str = "point cloud") -> PointClou
             raise InputError(f"{name}: normals contain NaN or infinite values")
         out.normals = nrm
     if pc.confidence is not None:
-        c = np.asarray(pc.confidence, dtype=np.float32).reshape(-1) if np.ndim(pc.confidence) == 2 and np.shape(pc.confidence)[1] == 1 else np.asarray(pc.confidence, dtype=np.float32)
+        c = np.asarray(pc.confidence, dtype=np.float32)
+        if c.ndim == 2 and c.shape[1] == 1:  # [N, 1] column
+            c = c[:, 0]
         if c.shape != (n,):
             raise InputError(f"{name}: confidence has length {list(c.shape)}, expected [{n}] (one per point)")
         if not np.isfinite(c).all():
@@ -192,7 +194,8 @@ def _from_ply(path: Path) -> PointCloud:
     if not all(k in props for k in "xyz"):
         raise InputError(f"{path}: PLY vertices lack x/y/z properties")
     pts = np.stack([props["x"], props["y"], props["z"]], 1)
-    nrm = np.stack([props["nx"], props["ny"], props["nz"]], 1) if all(k in props for k in ("nx", "ny", "nz")) else None
+    has_n = all(k in props for k in ("nx", "ny", "nz"))
+    nrm = np.stack([props["nx"], props["ny"], props["nz"]], 1) if has_n else None
     conf = props.get("confidence", props.get("conf"))
     col = None
     if all(k in props for k in ("red", "green", "blue")):

@@ -97,8 +97,8 @@ class EvalResult:
 
 
 def _split(shape: Any, name: str) -> tuple[np.ndarray, np.ndarray | None]:
-    """(vertices [V, 3], faces [F, 3] or None) from a (vertices, faces) pair or a bare `[N, 3]` array."""
-    if isinstance(shape, (tuple, list)) and len(shape) == 2:
+    """(vertices [V, 3], faces [F, 3] or None) from a `(vertices, faces)` tuple or a bare `[N, 3]` array."""
+    if isinstance(shape, tuple) and len(shape) == 2:
         v, f = shape
         f = None if f is None or np.asarray(f).size == 0 else np.asarray(f)
     else:

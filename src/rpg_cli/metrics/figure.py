@@ -23,8 +23,12 @@ DISTANCE = 5.2
 FOV_DEG = 40.0
 
 
-def look_at_w2c(eye: np.ndarray, target: np.ndarray = np.zeros(3), up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> np.ndarray:
-    """`[4, 4]` OpenCV camera-from-world (x right, y down, z forward) of a camera at `eye` looking at `target`."""
+def look_at_w2c(eye: Any, target: Any = None, up: Any = None) -> np.ndarray:
+    """`[4, 4]` OpenCV camera-from-world (x right, y down, z forward) of a camera at `eye [3]` looking at
+    `target [3]` (default the origin) with world `up [3]` (default +Y) pointing up in the image."""
+    eye = np.asarray(eye, dtype=np.float64)
+    target = np.zeros(3) if target is None else np.asarray(target, dtype=np.float64)
+    up = np.array([0.0, 1.0, 0.0]) if up is None else np.asarray(up, dtype=np.float64)
     z = target - eye
     z = z / np.linalg.norm(z)
     x = np.cross(z, up)
@@ -69,7 +73,7 @@ def error_figure(
     check_shape(v, "[V, 3]", "vertices")
     check_shape(f, "[F, 3]", "faces")
     check_shape(e, f"[{len(v)}]", "errors")
-    if str(path).lower().endswith(".png") is False:
+    if not str(path).lower().endswith(".png"):
         raise InputError(f"--figure: {path}: must be a .png file")
     colors = error_colormap(e, vmax)
     K, cams = _view_cameras(size)

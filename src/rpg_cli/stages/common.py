@@ -93,7 +93,7 @@ class StageContext:
         if self._recon_model is None:
             from rpg_cli.models.vggt import from_pretrained
 
-            self._recon_model = from_pretrained(self.recon_folder, kind=self.params.recon_kind)
+            self._recon_model = from_pretrained(self.recon_folder, kind=self.params.recon_kind, device=self.device)
         return self._recon_model
 
     def progress(self, stage: str, completed: int, total: int) -> None:

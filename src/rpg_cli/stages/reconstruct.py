@@ -123,7 +123,11 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
     V, _, H, W = images.shape
     with torch.no_grad():
         out = model(images.to(ctx.device))
-    extr, intr = pose_encoding_to_extri_intri(out["pose_enc"].float().cpu(), (H, W))
+    pose = out["pose_enc"].float().cpu()
+    # a degenerate field of view (≤ 0 or NaN from an untrained/poor model) would make every ray
+    # undefined: clamp it to [5°, 150°] (the pose encoding's last two entries are FoV_h, FoV_w)
+    pose[..., 7:] = torch.nan_to_num(pose[..., 7:], nan=0.87).clamp(np.deg2rad(5.0), np.deg2rad(150.0))
+    extr, intr = pose_encoding_to_extri_intri(pose, (H, W))
     w2c, K = _to44(extr[0].double()), intr[0].double()
     depth = out["depth"][0, ..., 0].float().cpu()
     depth_conf = out["depth_conf"][0].float().cpu()

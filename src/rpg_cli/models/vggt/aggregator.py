@@ -1,8 +1,8 @@
-"""VGGT aggregator: DINOv2 patch tokens + camera/register tokens, alternating frame and global attention.
-
-Matches facebookresearch/vggt/vggt/models/aggregator.py@e569633 (keys `camera_token`, `register_token`,
+"""Matches facebookresearch/vggt/vggt/models/aggregator.py@e569633 (keys `camera_token`, `register_token`,
 `patch_embed.*`, `frame_blocks.{i}.*`, `global_blocks.{i}.*`; the ImageNet mean/std buffers are
 non-persistent).
+
+VGGT aggregator: DINOv2 patch tokens + camera/register tokens, alternating frame and global attention.
 """
 
 from __future__ import annotations
@@ -68,6 +68,8 @@ class Aggregator(nn.Module):
         self.global_blocks = make_blocks()
         self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, embed_dim))
         self.register_token = nn.Parameter(torch.zeros(1, 2, num_register_tokens, embed_dim))
+        nn.init.normal_(self.camera_token, std=1e-6)  # as upstream; loaded checkpoints overwrite both
+        nn.init.normal_(self.register_token, std=1e-6)
         self.patch_start_idx = 1 + num_register_tokens
         self.reset_buffers()
 
@@ -86,14 +88,17 @@ class Aggregator(nn.Module):
         if kind == "dinov2":
             if not kwargs:
                 raise ValueError("patch_embed='dinov2' needs patch_embed_kwargs (DinoVisionTransformer arguments)")
-            vit = DinoVisionTransformer(**kwargs)
+            width = int(kwargs.get("embed_dim", 768))
         elif kind in VIT_VARIANTS:
-            vit = build_vit(kind, img_size, patch_size, num_register_tokens, **(kwargs or {}))
+            width = VIT_VARIANTS[kind]["embed_dim"]
         else:
             raise ValueError(f"Unknown patch_embed: {kind} (expected 'conv', 'dinov2' or one of {sorted(VIT_VARIANTS)})")
-        if vit.norm.normalized_shape[0] != embed_dim:
-            raise ValueError(f"patch_embed width {vit.norm.normalized_shape[0]} != aggregator embed_dim {embed_dim}")
-        self.patch_embed = vit
+        if width != embed_dim:
+            raise ValueError(f"patch_embed {kind!r} width {width} != aggregator embed_dim {embed_dim}")
+        if kind == "dinov2":
+            self.patch_embed = DinoVisionTransformer(**kwargs)
+        else:
+            self.patch_embed = build_vit(kind, img_size, patch_size, num_register_tokens, **(kwargs or {}))
 
     def embed_patches(self, images: torch.Tensor) -> torch.Tensor:
         """`[B*S, 3, H, W]` ImageNet-normalised -> patch tokens `[B*S, (H/p)(W/p), C]`."""

@@ -1,7 +1,7 @@
-"""DINOv2 vision transformer with register tokens: the aggregator's patch embedding.
-
-Matches facebookresearch/vggt/vggt/layers/vision_transformer.py@e569633 (keys `cls_token`, `pos_embed`,
+"""Matches facebookresearch/vggt/vggt/layers/vision_transformer.py@e569633 (keys `cls_token`, `pos_embed`,
 `register_tokens`, `mask_token`, `patch_embed.proj.*`, `blocks.{i}.*` (block_chunks = 0), `norm.*`).
+
+DINOv2 vision transformer with register tokens: the aggregator's patch embedding.
 
 Input: images `[N, 3, H, W]`, already ImageNet-normalised, H and W multiples of `patch_size`.
 Token order: cls, registers, patches (row-major). LayerNorm eps 1e-6 throughout.

@@ -1,6 +1,6 @@
-"""The 9-value `absT_quaR_FoV` camera encoding and its conversion to/from extrinsics and intrinsics.
+"""Matches facebookresearch/vggt/vggt/utils/pose_enc.py@e569633 and vggt/utils/rotation.py@e569633 (no parameters).
 
-Matches facebookresearch/vggt/vggt/utils/pose_enc.py@e569633 and vggt/utils/rotation.py@e569633 (no parameters).
+The 9-value `absT_quaR_FoV` camera encoding and its conversion to/from extrinsics and intrinsics.
 
 Conventions: extrinsics are camera-from-world `[R | t]` with OpenCV camera axes (x right, y down,
 z forward); quaternions are XYZW (scalar last); encoding = [t (3), q (4), fov_h, fov_w] in radians;

@@ -1,6 +1,6 @@
-"""Image preprocessing for VGGT on in-memory images (the equivalent of upstream `load_and_preprocess_images`).
+"""Matches facebookresearch/vggt/vggt/utils/load_fn.py@e569633 (behaviour only; no parameters).
 
-Matches facebookresearch/vggt/vggt/utils/load_fn.py@e569633 (behaviour only; no parameters).
+Image preprocessing for VGGT on in-memory images (the equivalent of upstream `load_and_preprocess_images`).
 
 Differences from upstream, by design: images come in as arrays/tensors (already white-composited RGB
 in [0, 1]; RGBA is composited over white here), resizing uses torch's antialiased bicubic (the same

@@ -1,7 +1,7 @@
-"""VGGT top model: aggregator + camera / depth / point heads (the track head is not built).
-
-Matches facebookresearch/vggt/vggt/models/vggt.py@e569633 (keys `aggregator.*`, `camera_head.*`,
+"""Matches facebookresearch/vggt/vggt/models/vggt.py@e569633 (keys `aggregator.*`, `camera_head.*`,
 `depth_head.*`, `point_head.*`; checkpoints' `track_head.*` are ignored when loading).
+
+VGGT top model: aggregator + camera / depth / point heads (the track head is not built).
 
 `config.json` layout read by `VGGT.from_config` / `from_pretrained` (every key optional; an empty or
 absent config is full-size VGGT-1B):
@@ -31,7 +31,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from rpg_cli.errors import WeightsError
+from rpg_cli.errors import InputError, WeightsError
 from rpg_cli.models.vggt.aggregator import Aggregator
 from rpg_cli.models.vggt.heads.camera_head import CameraHead
 from rpg_cli.models.vggt.heads.dpt_head import DPTHead
@@ -79,6 +79,7 @@ class VGGT(nn.Module):
         self.patch_size = psz
         self.kind = "vggt"
         self.rpg_config: dict[str, Any] = {"kind": "vggt", "max_views": 8, "image_size": int(agg["img_size"])}
+        self.config: dict[str, Any] = {"img_size": img_size, "patch_size": patch_size, "embed_dim": embed_dim}
         self.weights_path: Path | None = None
         self._weights_sha: str | None = None
 
@@ -107,6 +108,7 @@ class VGGT(nn.Module):
         model.kind = kind
         model.rpg_config.update(rpg)
         model.rpg_config["kind"] = kind
+        model.config = copy.deepcopy(cfg)
         return model
 
     # ------------------------------------------------------------------ forward
@@ -142,10 +144,10 @@ class VGGT(nn.Module):
         if images.dim() == 4:
             images = images.unsqueeze(0)
         if images.dim() != 5 or images.shape[2] != 3:
-            raise ValueError(f"images must be [S, 3, H, W] or [B, S, 3, H, W], got {list(images.shape)}")
+            raise InputError(f"images must be [S, 3, H, W] or [B, S, 3, H, W], got {list(images.shape)}")
         h, w = images.shape[-2:]
         if h % self.patch_size or w % self.patch_size:
-            raise ValueError(f"image size {h}x{w} is not a multiple of the patch size {self.patch_size}")
+            raise InputError(f"image size {h}x{w} is not a multiple of the patch size {self.patch_size}")
         tokens, psi = self.aggregator(images, keep_layers=sorted(self.needed_layers()))
         out: dict[str, Any] = {}
         with torch.autocast(device_type=images.device.type, enabled=False):
@@ -188,6 +190,11 @@ def file_sha256(path: str | Path, chunk: int = 1 << 24) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def weights_identity(folder: str | Path) -> str:
+    """sha256 hex digest of a weights folder's `model.safetensors` (or `model.pt`), without loading it."""
+    return file_sha256(find_weight_file(folder))
 
 
 def read_config(folder: str | Path) -> dict:
@@ -278,7 +285,11 @@ def from_pretrained(folder: str | Path, kind: str | None = None, device: str | t
 
 
 def save_pretrained(model: VGGT, folder: str | Path, config: dict | None = None, fmt: str = "safetensors") -> Path:
-    """Write `model.safetensors` (or `model.pt` with fmt="pt") + `config.json` in the official layout; returns the weight file."""
+    """Write `model.safetensors` (or `model.pt` with fmt="pt") + `config.json` in the official layout.
+
+    `config` defaults to the one the model was built from (`model.config`); its `rpg` section is
+    completed from `model.rpg_config`. Returns the weight file's path.
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
@@ -291,7 +302,7 @@ def save_pretrained(model: VGGT, folder: str | Path, config: dict | None = None,
         torch.save(sd, str(path))
     else:
         raise ValueError(f"fmt must be 'safetensors' or 'pt', got {fmt!r}")
-    cfg = dict(config or {})
-    cfg.setdefault("rpg", dict(model.rpg_config))
+    cfg = copy.deepcopy(dict(config if config is not None else model.config))
+    cfg["rpg"] = {**model.rpg_config, **(cfg.get("rpg") or {})}
     (folder / "config.json").write_text(json.dumps(cfg, indent=2))
     return path

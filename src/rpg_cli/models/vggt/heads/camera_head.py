@@ -1,7 +1,7 @@
-"""Camera head: iterative refinement of the 9-value `absT_quaR_FoV` pose encoding from the camera tokens.
-
-Matches facebookresearch/vggt/vggt/heads/camera_head.py@e569633 (keys `trunk.{i}.*`, `token_norm`,
+"""Matches facebookresearch/vggt/vggt/heads/camera_head.py@e569633 (keys `trunk.{i}.*`, `token_norm`,
 `trunk_norm`, `empty_pose_tokens`, `embed_pose`, `poseLN_modulation.1`, `pose_branch.fc{1,2}`).
+
+Camera head: iterative refinement of the 9-value `absT_quaR_FoV` pose encoding from the camera tokens.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""DPT head: dense prediction (depth or point map + confidence) from four aggregator layers.
-
-Matches facebookresearch/vggt/vggt/heads/dpt_head.py@e569633 (keys `norm`, `projects.{0..3}`,
+"""Matches facebookresearch/vggt/vggt/heads/dpt_head.py@e569633 (keys `norm`, `projects.{0..3}`,
 `resize_layers.{0,1,3}`, `scratch.layer{1..4}_rn`, `scratch.refinenet{1..4}.*`, `scratch.output_conv1`,
 `scratch.output_conv2.{0,2}`). The design follows Depth-Anything-V2's DPT.
+
+DPT head: dense prediction (depth or point map + confidence) from four aggregator layers.
 """
 
 from __future__ import annotations

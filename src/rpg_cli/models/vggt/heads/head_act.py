@@ -1,6 +1,6 @@
-"""Output activations of the VGGT heads (pure functions).
+"""Matches facebookresearch/vggt/vggt/heads/head_act.py@e569633 (no parameters).
 
-Matches facebookresearch/vggt/vggt/heads/head_act.py@e569633 (no parameters).
+Output activations of the VGGT heads (pure functions).
 """
 
 from __future__ import annotations

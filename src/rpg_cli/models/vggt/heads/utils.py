@@ -1,6 +1,6 @@
-"""Sinusoidal UV position embedding of the DPT heads (no parameters).
+"""Matches facebookresearch/vggt/vggt/heads/utils.py@e569633.
 
-Matches facebookresearch/vggt/vggt/heads/utils.py@e569633.
+Sinusoidal UV position embedding of the DPT heads (no parameters).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
-"""Multi-head self-attention with optional per-head q/k LayerNorm and 2D RoPE.
+"""Matches facebookresearch/vggt/vggt/layers/attention.py@e569633 (keys `qkv`, `proj`, `q_norm`, `k_norm`).
 
-Matches facebookresearch/vggt/vggt/layers/attention.py@e569633 (keys `qkv`, `proj`, `q_norm`, `k_norm`).
+Multi-head self-attention with optional per-head q/k LayerNorm and 2D RoPE.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
-"""Pre-norm transformer block with LayerScale (DINOv2 style), used by the ViT, the aggregator and the camera head.
-
-Matches facebookresearch/vggt/vggt/layers/block.py@e569633 (keys `norm1`, `attn.*`, `ls1.gamma`, `norm2`,
+"""Matches facebookresearch/vggt/vggt/layers/block.py@e569633 (keys `norm1`, `attn.*`, `ls1.gamma`, `norm2`,
 `mlp.*`, `ls2.gamma`).
+
+Pre-norm transformer block with LayerScale (DINOv2 style), used by the ViT, the aggregator and the camera head.
 """
 
 from __future__ import annotations

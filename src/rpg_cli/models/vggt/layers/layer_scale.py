@@ -1,6 +1,6 @@
-"""LayerScale: `x * gamma` with a learned per-channel `gamma [C]`.
+"""Matches facebookresearch/vggt/vggt/layers/layer_scale.py@e569633 (key `gamma`).
 
-Matches facebookresearch/vggt/vggt/layers/layer_scale.py@e569633 (key `gamma`).
+LayerScale: `x * gamma` with a learned per-channel `gamma [C]`.
 """
 
 from __future__ import annotations

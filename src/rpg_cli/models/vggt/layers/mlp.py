@@ -1,6 +1,6 @@
-"""Feed-forward layers: plain GELU `Mlp` (fc1, fc2) and DINOv2's `SwiGLUFFNFused` (w12, w3).
+"""Matches facebookresearch/vggt/vggt/layers/mlp.py@e569633 and vggt/layers/swiglu_ffn.py@e569633.
 
-Matches facebookresearch/vggt/vggt/layers/mlp.py@e569633 and vggt/layers/swiglu_ffn.py@e569633.
+Feed-forward layers: plain GELU `Mlp` (fc1, fc2) and DINOv2's `SwiGLUFFNFused` (w12, w3).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
-"""Conv patchify: `[B, 3, H, W] -> [B, (H/p)(W/p), C]` (row-major patches).
+"""Matches facebookresearch/vggt/vggt/layers/patch_embed.py@e569633 (key `proj`).
 
-Matches facebookresearch/vggt/vggt/layers/patch_embed.py@e569633 (key `proj`).
+Conv patchify: `[B, 3, H, W] -> [B, (H/p)(W/p), C]` (row-major patches).
 """
 
 from __future__ import annotations

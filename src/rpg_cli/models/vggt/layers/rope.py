@@ -1,6 +1,6 @@
-"""2D rotary position embedding of the aggregator's attention (no parameters).
+"""Matches facebookresearch/vggt/vggt/layers/rope.py@e569633 (module has no state-dict keys).
 
-Matches facebookresearch/vggt/vggt/layers/rope.py@e569633 (module has no state-dict keys).
+2D rotary position embedding of the aggregator's attention (no parameters).
 
 Positions are integer (row, col) pairs; the first half of each head's channels is rotated by the
 row, the second half by the column, each in "rotate-half" layout with base frequency `frequency`.

@@ -1,0 +1,1 @@
+"""Model re-implementations; no CLI imports."""

@@ -1,0 +1,73 @@
+"""Shared fixtures: paths to ../shared, small random-weight model folders in the official layouts, and
+a guard that no test opens a network connection."""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).resolve().parent
+
+
+def _shared() -> Path:
+    for cand in (HERE.parents[1] / "shared", Path("/work/shared")):
+        if cand.is_dir():
+            return cand
+    return HERE.parents[1] / "shared"
+
+
+SHARED = _shared()
+REAL = SHARED / "data" / "real"
+GOLDEN = SHARED / "reference" / "golden"
+
+
+@pytest.fixture(autouse=True)
+def _no_network(monkeypatch):
+    """Any attempt to open an internet socket fails the test (models never touch the network)."""
+
+    real_connect = socket.socket.connect
+
+    def guarded(self, address):
+        if self.family in (socket.AF_INET, socket.AF_INET6):
+            host = address[0] if isinstance(address, tuple) else address
+            if host not in ("127.0.0.1", "localhost", "::1"):
+                raise AssertionError(f"a test tried to open a network connection to {address!r}")
+        return real_connect(self, address)
+
+    monkeypatch.setattr(socket.socket, "connect", guarded)
+    monkeypatch.setattr(socket, "create_connection", lambda *a, **k: (_ for _ in ()).throw(AssertionError("network")))
+
+
+def build_random_models(root: Path, multiview: bool = True, seed: int = 0) -> tuple[Path, Path]:
+    """Small random-weight models in the official layouts: `<root>/shape/hunyuan3d-dit-v2-1/` and
+    `<root>/recon/` (config.json + model.safetensors). Same classes and loaders as the real ones."""
+    import torch
+
+    from rpg_cli.models.hunyuan.loader import build_modules, make_config, save_pretrained
+    from rpg_cli.models.vggt.vggt import VGGT, save_pretrained as save_vggt
+
+    torch.manual_seed(seed)
+    vae = json.loads((GOLDEN / "vae_tiny.json").read_text())
+    vae.update(num_latents=32, pc_size=512)
+    dit = json.loads((GOLDEN / "dit_tiny.json").read_text())
+    dino = json.loads((GOLDEN / "dino_tiny.json").read_text())
+    cfg = make_config(dit, vae, dino, rpg={"max_views": 4, "multiview": multiview, "image_size": 56}, image_size=56)
+    d, c, v = build_modules(cfg, multiview=multiview)
+    shape = root / "shape"
+    save_pretrained({"model": d, "vae": v, "conditioner": c}, shape, config=cfg)
+    vcfg = json.loads((GOLDEN / "vggt_tiny.json").read_text())
+    model = VGGT.from_config({**vcfg, "rpg": {"kind": "ca-vggt", "max_views": 8, "image_size": 56}})
+    recon = root / "recon"
+    save_vggt(model, recon)
+    cj = json.loads((recon / "config.json").read_text())
+    cj["rpg"] = {**cj.get("rpg", {}), "kind": "ca-vggt", "max_views": 8, "image_size": 56}
+    (recon / "config.json").write_text(json.dumps(cj))
+    return shape, recon
+
+
+@pytest.fixture(scope="session")
+def random_models(tmp_path_factory) -> tuple[Path, Path]:
+    return build_random_models(tmp_path_factory.mktemp("models"))

@@ -1,0 +1,113 @@
+"""Write the rpg-tiny weights in the official layouts from the training exports under runs/.
+
+    src/rpg_cli/weights/rpg-tiny/hunyuan3d-dit-v2-1/{config.yaml, model.safetensors}   (model.*, vae.*, conditioner.*)
+    src/rpg_cli/weights/rpg-tiny/ca-vggt/{config.json, model.safetensors}              (facebook/VGGT-1B layout)
+
+`ship_shape()` needs runs/vae/export.pt; without runs/dit/export.pt the DiT and conditioner are written
+at their (seeded) initialisation and `rpg.dit_trained` is false. `ship_vggt()` needs runs/vggt/export.pt.
+Both go through the loaders' `save_pretrained` and are re-read with `from_pretrained` as a check.
+Training metadata goes in the `rpg:` block of config.yaml / config.json; `training.json` beside each
+holds the same plus the eval figures written by tools/eval_tiny.py.
+Usage: python tools/ship_tiny.py [shape|vggt|all]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import torch
+
+import tiny_common as C
+
+SHAPE_DIR = C.WEIGHTS
+VGGT_DIR = C.WEIGHTS / "ca-vggt"
+CORPUS = {"corpus": "rpg_cli.corpus", "train_split": "train", "val_split": "val",
+          "test_split_never_trained": "test", "category_rule": "CATEGORIES[seed % len(CATEGORIES)]"}
+
+
+def _merge_training_json(path, key: str, value: dict) -> None:
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data[key] = value
+    C.write_json(path, data)
+
+
+def ship_shape() -> None:
+    from rpg_cli.models.hunyuan.conditioner import MultiViewConditioner
+    from rpg_cli.models.hunyuan.dit import ShapeDiT
+    from rpg_cli.models.hunyuan.loader import from_pretrained, make_config, save_pretrained
+    from rpg_cli.models.hunyuan.vae import ShapeVAE
+
+    import train_dit as D
+
+    vae_x = torch.load(C.RUNS / "vae" / "export.pt", weights_only=False)
+    vae = ShapeVAE(**vae_x["params"])
+    vae.load_state_dict(vae_x["state_dict"])
+    dit_path = C.RUNS / "dit" / "export.pt"
+    if dit_path.exists():
+        dx = torch.load(dit_path, weights_only=False)
+        dit = ShapeDiT(**dx["dit_params"])
+        dit.load_state_dict(dx["dit"])
+        cond = MultiViewConditioner(dx["dino_config"], multiview=True)
+        cond.load_state_dict(dx["conditioner"])
+        dit_meta, dit_params, dino = dx["meta"], dx["dit_params"], dx["dino_config"]
+    else:
+        torch.manual_seed(0)
+        dit_params, dino = D.dit_params(vae_x["params"]), D.DINO_CONFIG
+        dit = ShapeDiT(**dit_params)
+        cond = MultiViewConditioner(dino, multiview=True)
+        dit_meta = None
+    vae_meta = {k: (float(v) if isinstance(v, float) else v) for k, v in vae_x["meta"].items()}
+    rpg = {
+        "multiview": True,
+        "max_views": 4,
+        "image_size": D.IMAGE_SIZE,
+        "sdf_target": f"clamp({C.SDF_SCALE:g} * sdf, -1, 1), positive inside",
+        "dit_trained": dit_meta is not None,
+        "training": {
+            **CORPUS,
+            "vae": {"steps": int(vae_meta["step"]), "wall_s": round(float(vae_meta["elapsed"]), 1),
+                    "final_l1_ema": round(float(vae_meta["rec_ema"]), 5), "shapes": int(vae_meta["shapes"]),
+                    "latent_std": round(float(vae_meta["latent_std"]), 5)},
+            "dit": None if dit_meta is None else {
+                "steps": int(dit_meta["step"]), "wall_s": round(float(dit_meta["elapsed"]), 1),
+                "final_mse_ema": round(float(dit_meta["loss_ema"]), 5), "shapes": int(dit_meta["shapes"]),
+                "views_per_sample": "1-4", "cond_dropout": 0.1},
+            "renders": "tools/make_tiny_data.py views: random directions on a sphere, FOV 38-63 deg, "
+                       "intrinsics re-aimed at the object's 0.15-border square crop, 112 px",
+        },
+    }
+    cfg = make_config(dit_params, vae_x["params"], dino, rpg=rpg, image_size=D.IMAGE_SIZE)
+    cfg["image_processor"]["params"] = {"size": D.IMAGE_SIZE, "border_ratio": 0.15}
+    save_pretrained({"model": dit, "vae": vae, "conditioner": cond}, SHAPE_DIR, config=cfg)
+    m = from_pretrained(SHAPE_DIR)
+    assert m.multiview and m.vae is not None
+    _merge_training_json(SHAPE_DIR / "hunyuan3d-dit-v2-1" / "training.json", "training", rpg["training"])
+
+
+def ship_vggt() -> None:
+    from rpg_cli.models.vggt.vggt import VGGT, from_pretrained, save_pretrained
+
+    import train_vggt as V
+
+    vx = torch.load(C.RUNS / "vggt" / "export.pt", weights_only=False)
+    cfg = json.loads(json.dumps(vx["config"]))
+    meta = vx["meta"]
+    cfg["rpg"] = {"kind": "ca-vggt", "max_views": 8, "image_size": V.IMAGE_SIZE, "preprocess_mode": "object",
+                  "training": {**CORPUS, "steps": int(meta["step"]), "wall_s": round(float(meta["elapsed"]), 1),
+                               "final_loss_ema": round(float(meta["loss_ema"]), 5), "shapes": int(meta["shapes"]),
+                               "views_per_sample": "1-6"}}
+    model = VGGT.from_config(cfg)
+    model.load_state_dict(vx["state_dict"])
+    save_pretrained(model, VGGT_DIR, config=cfg)
+    m = from_pretrained(VGGT_DIR)
+    assert m.kind == "ca-vggt"
+    _merge_training_json(VGGT_DIR / "training.json", "training", cfg["rpg"]["training"])
+
+
+if __name__ == "__main__":
+    what = sys.argv[1] if len(sys.argv) > 1 else "all"
+    if what in ("shape", "all"):
+        ship_shape()
+    if what in ("vggt", "all") and (C.RUNS / "vggt" / "export.pt").exists():
+        ship_vggt()

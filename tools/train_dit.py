@@ -1,0 +1,212 @@
+"""Train DiT-tiny multi-view (`ShapeDiT` + `MultiViewConditioner` with a small DINOv2-layout ViT, jointly).
+
+Flow matching in the ShapeVAE-tiny latent space (latents x scale_factor), Hunyuan3D-2.1 convention:
+x_t = t * x1 + (1 - t) * x0 with x0 ~ N(0, I) noise, x1 data, target v = x1 - x0, t ~ U[0, 1] given raw.
+Condition: 1-4 rendered views per sample (one count per batch), each through `preprocess_image`
+(0.15 border crop, ImageNet normalisation) with its intrinsics moved to the crop (`crop_intrinsics`),
+Plücker rays per DINO patch in the relative canonical frame: the world (shape and cameras) is rotated
+about Y by the method.md §4 rule w.r.t. the sample's first view, so the target latents are those of the
+rotated shape (precomputed for the 4 quarter turns with the trained VAE, posterior means, full clouds,
+FPS from index 0). 10 % condition dropout (the whole context zeroed) for CFG.
+Resumable (runs/dit/ckpt.pt); exports runs/dit/export.pt periodically and at the end, then ships.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+import tiny_common as C
+from rpg_cli.geometry.cameras import rot_y_quarter, camera_centers, canonical_yaw_k, transform_cameras
+from rpg_cli.geometry.plucker import patch_ray_embedding
+from rpg_cli.models.hunyuan.conditioner import MultiViewConditioner, crop_intrinsics, preprocess_image
+from rpg_cli.models.hunyuan.dit import ShapeDiT
+from rpg_cli.models.hunyuan.vae import ShapeVAE
+
+LOG = C.RUNS / "logs" / "train_dit.log"
+CKPT = C.RUNS / "dit" / "ckpt.pt"
+EXPORT = C.RUNS / "dit" / "export.pt"
+CACHE = C.RUNS / "dit" / "cache.pt"
+
+IMAGE_SIZE = 112
+DINO_CONFIG: dict = dict(
+    hidden_size=64, num_hidden_layers=3, num_attention_heads=4, mlp_ratio=4, patch_size=14, image_size=IMAGE_SIZE,
+    num_channels=3, hidden_act="gelu", layer_norm_eps=1e-6, layerscale_value=1.0, use_swiglu_ffn=False,
+    qkv_bias=True, hidden_dropout_prob=0.0, attention_probs_dropout_prob=0.0, drop_path_rate=0.0,
+    initializer_range=0.02, model_type="dinov2",
+)
+
+
+def dit_params(vae_params: dict) -> dict:
+    return dict(input_size=vae_params["num_latents"], in_channels=vae_params["embed_dim"], hidden_size=128,
+                context_dim=DINO_CONFIG["hidden_size"], depth=5, num_heads=4, mlp_ratio=4.0, norm_type="layer",
+                qk_norm_type="rms", qk_norm=True, text_len=4 * (1 + (IMAGE_SIZE // 14) ** 2), qkv_bias=False,
+                with_decoupled_ca=False, use_pos_emb=False, use_attention_pooling=False,
+                guidance_cond_proj_dim=None, num_moe_layers=1, num_experts=2, moe_top_k=1)
+
+
+def load_views(split: str = "train") -> dict[str, np.ndarray]:
+    files = sorted(p for p in (C.DATA / split).glob("views_*.npz") if ".tmp" not in p.name)
+    parts = [dict(np.load(p)) for p in files]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def cond_inputs(rgba: np.ndarray, K: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """One render `[H, W, 4]` uint8 + K -> (DINO image [3, S, S], intrinsics of that image [3, 3])."""
+    img, box = preprocess_image(rgba[..., :3], rgba[..., 3], size=IMAGE_SIZE)
+    return img, crop_intrinsics(torch.from_numpy(K).float(), box, IMAGE_SIZE)
+
+
+@torch.no_grad()
+def build_cache(vae: ShapeVAE, scale: float) -> dict:
+    """Latents of the 4 quarter-turn rotations of every shape with views, DINO inputs of every view."""
+    geo = C.GeoData("train")
+    views = load_views("train")
+    seed_to_geo = {int(s): i for i, s in enumerate(geo.cat["seed"])}
+    keep = [i for i, s in enumerate(views["seed"]) if int(s) in seed_to_geo]
+    pc, T = vae.config.pc_size, vae.config.num_latents
+    lat = []
+    imgs, Ks = [], []
+    for vi in keep:
+        gi = seed_to_geo[int(views["seed"][vi])]
+        surf = geo.cat["surf"][gi].astype(np.float32)
+        rng = np.random.default_rng(int(views["seed"][vi]))
+        rows = C.surface_rows(surf[rng.choice(surf.shape[0], pc, replace=False)])
+        per = []
+        for j in range(4):
+            R = rot_y_quarter(j)
+            r = rows.clone()
+            r[:, :3] = rows[:, :3] @ R.T
+            r[:, 3:6] = rows[:, 3:6] @ R.T
+            q = C.fps_rows(r, T, 0)
+            per.append(vae.encode(r[None], q[None])[0] * scale)
+        lat.append(torch.stack(per))
+        vi_imgs, vi_K = [], []
+        for v in range(views["rgba"].shape[1]):
+            img, Kc = cond_inputs(views["rgba"][vi, v], views["K"][vi, v])
+            vi_imgs.append(img.half())
+            vi_K.append(Kc)
+        imgs.append(torch.stack(vi_imgs))
+        Ks.append(torch.stack(vi_K))
+    return dict(lat=torch.stack(lat), imgs=torch.stack(imgs), K=torch.stack(Ks),
+                w2c=torch.from_numpy(views["w2c"][keep]).float(), seed=torch.from_numpy(views["seed"][keep]))
+
+
+def sample_condition(cache: dict, idx: np.ndarray, n_views: int, rng: np.random.Generator
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """-> images [B, V, 3, S, S], rays [B, V, P, 6], target latents [B, T, C] in the canonical frame."""
+    imgs, rays, lats = [], [], []
+    nv_total = cache["imgs"].shape[1]
+    for i in idx:
+        vs = rng.choice(nv_total, n_views, replace=False)
+        w2c = cache["w2c"][i, vs]
+        k = canonical_yaw_k(camera_centers(w2c[0]))
+        j = (-k) % 4
+        S = torch.eye(4)
+        S[:3, :3] = rot_y_quarter(j)
+        w2c_c = transform_cameras(w2c, S)
+        rays.append(patch_ray_embedding(cache["K"][i, vs], w2c_c, IMAGE_SIZE, IMAGE_SIZE, 14))
+        imgs.append(cache["imgs"][i, vs].float())
+        lats.append(cache["lat"][i, j])
+    return torch.stack(imgs), torch.stack(rays), torch.stack(lats)
+
+
+def export(dit, cond, vae_export: dict, meta: dict) -> None:
+    C.save_ckpt(EXPORT, dit_params=dit_params(vae_export["params"]), dino_config=DINO_CONFIG,
+                dit=dit.state_dict(), conditioner=cond.state_dict(), meta=meta, image_size=IMAGE_SIZE)
+    C.log(LOG, f"exported step {meta['step']}")
+    try:
+        import ship_tiny
+
+        ship_tiny.ship_shape()
+    except Exception as e:  # keep training; the ship step is retried at the next export
+        C.log(LOG, f"ship failed: {type(e).__name__}: {e}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--minutes", type=float, default=35.0)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--export-every", type=float, default=300.0)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    vae_export = torch.load(C.RUNS / "vae" / "export.pt", weights_only=False)
+    vae = ShapeVAE(**vae_export["params"]).eval()
+    vae.load_state_dict(vae_export["state_dict"])
+    scale = float(vae_export["params"]["scale_factor"])
+    if CACHE.exists():
+        cache = torch.load(CACHE, weights_only=False)
+    else:
+        t0 = time.time()
+        cache = build_cache(vae, scale)
+        C.save_ckpt(CACHE, **cache)
+        C.log(LOG, f"cache: {cache['lat'].shape[0]} shapes, {time.time() - t0:.0f}s, latent std "
+                   f"{float(cache['lat'].std()):.3f}")
+    dit = ShapeDiT(**dit_params(vae_export["params"]))
+    cond = MultiViewConditioner(DINO_CONFIG, multiview=True)
+    params = list(dit.parameters()) + list(cond.parameters())
+    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=0.01)
+    step, elapsed = 0, 0.0
+    if CKPT.exists():
+        st = torch.load(CKPT, weights_only=False)
+        dit.load_state_dict(st["dit"])
+        cond.load_state_dict(st["cond"])
+        opt.load_state_dict(st["opt"])
+        step, elapsed = st["step"], st["elapsed"]
+        C.log(LOG, f"resumed at step {step}")
+    C.log(LOG, f"dit params {sum(p.numel() for p in dit.parameters())}, conditioner "
+               f"{sum(p.numel() for p in cond.parameters())}, shapes {cache['lat'].shape[0]}")
+    rng = np.random.default_rng(args.seed + step)
+    gen = torch.Generator().manual_seed(args.seed + step)
+    budget = args.minutes * 60
+    t_start = time.time() - elapsed
+    last_export = time.time()
+    ema = None
+    n = cache["lat"].shape[0]
+    while True:
+        elapsed = time.time() - t_start
+        if elapsed >= budget:
+            break
+        for g in opt.param_groups:
+            g["lr"] = C.lr_at(elapsed / budget, args.lr)
+        nv = int(rng.integers(1, 5))
+        idx = rng.integers(0, n, args.batch)
+        imgs, rays, x1 = sample_condition(cache, idx, nv, rng)
+        ctx = cond(imgs, rays)
+        drop = torch.rand(args.batch, generator=gen) < 0.1
+        ctx = torch.where(drop[:, None, None], torch.zeros_like(ctx), ctx)
+        x0 = torch.randn(x1.shape, generator=gen)
+        t = torch.rand(args.batch, generator=gen)
+        xt = t[:, None, None] * x1 + (1 - t[:, None, None]) * x0
+        v = dit(xt, t, ctx)
+        loss = (v - (x1 - x0)).square().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        step += 1
+        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+        if step % 20 == 0:
+            C.log(LOG, f"step {step} t {elapsed:.0f}s views {nv} loss {loss.item():.4f} ema {ema:.4f} "
+                       f"lr {opt.param_groups[0]['lr']:.2e}")
+        if step % 100 == 0:
+            C.save_ckpt(CKPT, dit=dit.state_dict(), cond=cond.state_dict(), opt=opt.state_dict(), step=step,
+                        elapsed=time.time() - t_start)
+        if time.time() - last_export > args.export_every:
+            export(dit, cond, vae_export, dict(step=step, elapsed=elapsed, loss_ema=ema, shapes=n))
+            last_export = time.time()
+    C.save_ckpt(CKPT, dit=dit.state_dict(), cond=cond.state_dict(), opt=opt.state_dict(), step=step,
+                elapsed=time.time() - t_start)
+    export(dit, cond, vae_export, dict(step=step, elapsed=time.time() - t_start, loss_ema=ema, shapes=n, final=True))
+    C.log(LOG, "done")
+
+
+if __name__ == "__main__":
+    main()
