@@ -42,7 +42,7 @@ def test_shape_sdf_mesh_bounds(category):
     assert m.is_watertight and m.volume > 0
     # sign: positive inside (a small step against the outward normal), negative outside
     p, n = _samples(v, f)
-    eps = 0.01
+    eps = 0.006
     inside = s.sdf(p - eps * n) > 0
     outside = s.sdf(p + eps * n) < 0
     assert float(inside.float().mean()) > 0.9 and float(outside.float().mean()) > 0.9  # MC cuts sharp edges

@@ -1,6 +1,6 @@
 """Benchmark exact FPS: rpg's pruned exact FPS vs brute force vs fpsample (81,920 -> 2,048 by default).
 
-Usage: python tools/bench_fps.py [--n 81920] [--k 2048] [--repeats 3]
+Usage: python tools/bench_fps.py [--n 81920] [--k 2048] [--repeats 3] [--large 400000] [--torch-loop]
 Prints the best-of-repeats wall and process-CPU time of each method and whether its indices equal brute force
 started at the same index. fpsample's bucket (QuickFPS) method does not honour start_idx as an index
 of the input (it starts elsewhere), so it is compared with brute force started at its own first pick.
@@ -32,6 +32,8 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=81920)
     ap.add_argument("--k", type=int, default=2048)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--torch-loop", action="store_true",
+                    help="also time a plain allocating torch loop (slow, very sensitive to CPU load)")
     ap.add_argument("--large", type=int, default=400000, help="also time the pruned path on this many points (0: skip)")
     args = ap.parse_args()
     g = torch.Generator().manual_seed(0)
@@ -58,7 +60,8 @@ def main() -> None:
                 out.append(i)
             return np.array(out)
 
-        rows.insert(1, ("plain torch loop (allocating, 1 run)", *_best(torch_loop, 1), ref))
+        if args.torch_loop:
+            rows.insert(1, ("plain torch loop (allocating, 1 run)", *_best(torch_loop, 1), ref))
         try:
             import fpsample
 

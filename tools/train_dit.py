@@ -45,7 +45,7 @@ def dit_params(vae_params: dict) -> dict:
                 context_dim=DINO_CONFIG["hidden_size"], depth=5, num_heads=4, mlp_ratio=4.0, norm_type="layer",
                 qk_norm_type="rms", qk_norm=True, text_len=4 * (1 + (IMAGE_SIZE // 14) ** 2), qkv_bias=False,
                 with_decoupled_ca=False, use_pos_emb=False, use_attention_pooling=False,
-                guidance_cond_proj_dim=None, num_moe_layers=1, num_experts=2, moe_top_k=1)
+                guidance_cond_proj_dim=None, num_moe_layers=0, num_experts=2, moe_top_k=1)
 
 
 def load_views(split: str = "train") -> dict[str, np.ndarray]:

@@ -304,7 +304,7 @@ def bench(P: _P) -> list[Part]:
         parts.append((S.box([w / 2, 0.03, sw / 2]).translate([0, h, z]), P.c(0)))
     if P.p(0.5):
         for sx in (-1, 1):
-            parts.append((S.box([0.03, h / 2, d / 2]).translate([sx * (w / 2 - 0.08), h / 2, 0]), P.c(1)))
+            parts.append((S.box([0.035, h / 2, d / 2]).translate([sx * (w / 2 - 0.08), h / 2, 0]), P.c(1)))
     else:
         nl = P.i(2, 3)  # legs per long side
         for k in range(nl):
@@ -313,7 +313,7 @@ def bench(P: _P) -> list[Part]:
                 parts.append((S.box([0.03, h / 2, 0.03]).translate([x, h / 2, sz * (d / 2 - 0.04)]), P.c(1)))
     if P.p(0.4):
         hb = P.u(0.25, 0.4)
-        parts.append((S.box([w / 2, hb / 2, 0.025]).translate([0, h + 0.05 + hb / 2, -d / 2]), P.c(2)))
+        parts.append((S.box([w / 2, hb / 2, 0.035]).translate([0, h + 0.05 + hb / 2, -d / 2]), P.c(2)))
         for sx in (-1, 1):
             parts.append((S.box([0.03, (hb + 0.05) / 2, 0.03]).translate([sx * (w / 2 - 0.08), h + (hb + 0.05) / 2, -d / 2]), P.c(2)))
     return parts
@@ -329,7 +329,7 @@ def shelf(P: _P) -> list[Part]:
         y = t + (h - 2 * t) * k / (n - 1)
         parts.append((S.box([w / 2, t, d / 2]).translate([0, y, 0]), P.c(1)))
     if P.p(0.6):
-        parts.append((S.box([w / 2, h / 2, t / 2]).translate([0, h / 2, -d / 2 + t / 2]), P.c(2)))
+        parts.append((S.box([w / 2, h / 2, t]).translate([0, h / 2, -d / 2 + t]), P.c(2)))
     if P.p(0.4):  # asymmetric divider in one compartment
         k = P.i(0, n - 2)
         y0, y1 = t + (h - 2 * t) * k / (n - 1), t + (h - 2 * t) * (k + 1) / (n - 1)

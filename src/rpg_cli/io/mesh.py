@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from rpg_cli.errors import InputError
-from rpg_cli.io.pointcloud import atomic_write_bytes
+from rpg_cli.cache import atomic_write_bytes
 
 MESH_FORMATS = (".ply", ".obj", ".glb", ".stl")
 

@@ -13,6 +13,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from rpg_cli.cache import atomic_write_bytes  # noqa: F401 - re-exported for io users
 import numpy as np
 
 from rpg_cli.errors import InputError
@@ -242,21 +243,6 @@ def load_point_cloud(path: str | Path) -> PointCloud:
     else:
         raise InputError(f"{p}: unsupported point-cloud format {ext!r} (use .ply, .npy or .npz)")
     return validate_point_cloud(pc, str(p))
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write `data` to a temporary file in the same folder, then rename it over `path`."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def point_cloud_ply_bytes(pc: PointCloud) -> bytes:

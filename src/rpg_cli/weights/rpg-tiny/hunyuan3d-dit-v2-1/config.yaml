@@ -1,0 +1,102 @@
+model:
+  target: hy3dshape.models.denoisers.hunyuandit.HunYuanDiTPlain
+  params:
+    input_size: 128
+    in_channels: 16
+    hidden_size: 128
+    context_dim: 64
+    depth: 5
+    num_heads: 4
+    mlp_ratio: 4.0
+    norm_type: layer
+    qk_norm_type: rms
+    qk_norm: true
+    text_len: 260
+    qkv_bias: false
+    with_decoupled_ca: false
+    use_pos_emb: false
+    use_attention_pooling: false
+    guidance_cond_proj_dim: null
+    num_moe_layers: 0
+    num_experts: 2
+    moe_top_k: 1
+vae:
+  target: hy3dshape.models.autoencoders.ShapeVAE
+  params:
+    num_latents: 128
+    embed_dim: 16
+    width: 64
+    heads: 4
+    num_decoder_layers: 2
+    num_encoder_layers: 1
+    pc_size: 1024
+    pc_sharpedge_size: 0
+    point_feats: 4
+    downsample_ratio: 8
+    geo_decoder_downsample_ratio: 1
+    geo_decoder_mlp_expand_ratio: 4
+    geo_decoder_ln_post: true
+    num_freqs: 8
+    include_pi: false
+    qkv_bias: false
+    qk_norm: true
+    label_type: binary
+    drop_path_rate: 0.0
+    scale_factor: 1.0195537648620974
+    use_ln_post: true
+conditioner:
+  target: hy3dshape.models.conditioner.SingleImageEncoder
+  params:
+    main_image_encoder:
+      type: DinoImageEncoder
+      kwargs:
+        config:
+          hidden_size: 64
+          num_hidden_layers: 3
+          num_attention_heads: 4
+          mlp_ratio: 4
+          patch_size: 14
+          image_size: 112
+          num_channels: 3
+          hidden_act: gelu
+          layer_norm_eps: 1.0e-06
+          layerscale_value: 1.0
+          use_swiglu_ffn: false
+          qkv_bias: true
+          hidden_dropout_prob: 0.0
+          attention_probs_dropout_prob: 0.0
+          drop_path_rate: 0.0
+          initializer_range: 0.02
+          model_type: dinov2
+        image_size: 112
+        use_cls_token: true
+scheduler:
+  target: hy3dshape.schedulers.FlowMatchEulerDiscreteScheduler
+  params:
+    num_train_timesteps: 1000
+image_processor:
+  target: hy3dshape.preprocessors.ImageProcessorV2
+  params:
+    size: 112
+    border_ratio: 0.15
+rpg:
+  multiview: true
+  max_views: 4
+  image_size: 112
+  sdf_target: clamp(10 * sdf, -1, 1), positive inside
+  dit_trained: false
+  training:
+    corpus: rpg_cli.corpus
+    train_split: train
+    val_split: val
+    test_split_never_trained: test
+    category_rule: CATEGORIES[seed % len(CATEGORIES)]
+    vae:
+      steps: 51
+      wall_s: 298.9
+      final_l1_ema: 0.38704
+      shapes: 320
+      latent_std: 0.98082
+    dit: null
+    renders: 'tools/make_tiny_data.py views: random directions on a sphere, FOV 38-63
+      deg, intrinsics re-aimed at the object''s 0.15-border square crop, 112 px'
