@@ -4,10 +4,21 @@ a guard that no test opens a network connection."""
 from __future__ import annotations
 
 import json
+import os
 import socket
 from pathlib import Path
 
 import pytest
+
+# One intra-op thread: on a loaded 2-core machine two OpenMP threads spin against each other and
+# small ops get ~100× slower; results are only compared within one thread count anyway.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+try:
+    import torch
+
+    torch.set_num_threads(1)
+except ImportError:  # pragma: no cover
+    pass
 
 HERE = Path(__file__).resolve().parent
 

@@ -154,7 +154,7 @@ def test_write_render_cond_layout_and_round_trip(tmp_path):
 
 
 def test_cli_render_corpus_and_train(tmp_path):
-    r = runner.invoke(app, ["render", "corpus:mug:200002", "-o", str(tmp_path / "m"), "--views", "3",
+    r = runner.invoke(app, ["render", "corpus:stool:200002", "-o", str(tmp_path / "m"), "--views", "3",
                             "--size", "64", "--protocol", "train", "--json"])
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)

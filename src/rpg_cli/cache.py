@@ -128,16 +128,53 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+FAILPOINT_ENV = "RPG_FAILPOINT"
+_failpoint_hits: dict[str, int] = {}
+
+
+def failpoint(name: str) -> None:
+    """Fault injection for the robustness suite (`tests/test_faults.py`, `tools/fault_inject.py`).
+
+    ``$RPG_FAILPOINT`` = ``[kill|int@]PATTERN[#N]``: at the N-th (default first) point whose name
+    matches the glob PATTERN, this process sends itself SIGKILL (``kill``, the default) or SIGINT
+    (``int``). Points: ``stage:<stage>`` (a stage starts computing), ``progress:<stage>`` (a stage's
+    inner loop reports progress), ``write:<file name>`` (half of a file is in its temporary file),
+    ``rename:<file name>`` (complete and fsynced, not yet renamed), ``saved:<stage>`` (artifact
+    renamed into place). Unset: a dictionary lookup, nothing else.
+    """
+    spec = os.environ.get(FAILPOINT_ENV)
+    if not spec:
+        return
+    import fnmatch
+    import signal
+
+    action, _, rest = spec.rpartition("@")
+    pattern, _, nth = rest.partition("#")
+    if not fnmatch.fnmatchcase(name, pattern):
+        return
+    hits = _failpoint_hits[spec] = _failpoint_hits.get(spec, 0) + 1
+    if hits == int(nth or 1):
+        os.kill(os.getpid(), signal.SIGINT if action == "int" else signal.SIGKILL)
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` atomically: temp file in the same folder, fsync, rename, fsync folder."""
+    """Write `data` to `path` atomically: temp file in the same folder, fsync, rename, fsync folder.
+
+    The temporary file is ``.<name>.<pid>.<random>.tmp``: `remove_dead_temporaries` can tell the
+    leftovers of a killed process from a live writer's file.
+    """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            half = len(data) // 2
+            f.write(data[:half])
+            failpoint(f"write:{path.name}")
+            f.write(data[half:])
             f.flush()
             os.fsync(f.fileno())
+        failpoint(f"rename:{path.name}")
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -391,6 +428,38 @@ def _read_json(path: Path, warn: Warn) -> dict[str, Any] | None:
 
 def _short(e: BaseException) -> str:
     return " ".join(f"{type(e).__name__}: {e}".split())[:200]
+
+
+def remove_dead_temporaries(target: Path) -> None:
+    """Delete ``.<target name>.<pid>.*.tmp`` beside `target` left by writers that no longer run
+    (a run killed while writing its output mesh); a live process's temporary file is kept."""
+    target = Path(target)
+    for p in target.parent.glob(f".{glob_escape(target.name)}.*.tmp"):
+        pid = p.name[len(target.name) + 2 :].split(".", 1)[0]
+        if not pid.isdigit() or _pid_alive(int(pid)):
+            continue
+        try:
+            p.unlink()
+        except OSError:
+            pass
+
+
+def glob_escape(name: str) -> str:
+    import glob
+
+    return glob.escape(name)
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def remove_stale_temporaries(workdir: Path, names: Iterable[str] = ()) -> None:

@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from rpg_cli.cache import Artifact, WorkDir, cache_key, remove_stale_temporaries
+from rpg_cli.cache import Artifact, WorkDir, cache_key, failpoint, remove_stale_temporaries
 from rpg_cli.errors import InputError
 from rpg_cli.stages import (
     denoise,
@@ -242,6 +242,7 @@ def run_pipeline(
         names = names[: names.index(until) + 1]
     emit = on_event or (lambda *a: None)
     ctx = ctx or StageContext(params=params, device=params.device)
+    check_view_limits(params, ctx, names)
     ctx.on_event = emit
     result = RunResult(workdir=Path(workdir))
     wd = WorkDir(workdir, warn=warn)
@@ -270,6 +271,7 @@ def run_pipeline(
             nfe = 0
             if art is None:
                 emit(name, "start", {})
+                failpoint(f"stage:{name}")
                 upstream = {n: _need(result, wd, n, keys[n]) for n in input_names}
                 out: StageOutput = module.run(ctx, upstream, own)
                 header = {
@@ -281,6 +283,7 @@ def run_pipeline(
                     "meta": out.meta,
                 }
                 art = wd.save(index, name, key, out.arrays, header)
+                failpoint(f"saved:{name}")
                 nfe = out.nfe
             seconds = time.perf_counter() - t0
             result.artifacts[name] = art
@@ -300,6 +303,28 @@ def run_pipeline(
             )
         wd.record_chain(chain, {"run": _params_record(params)})
     return result
+
+
+def check_view_limits(params: RunParams, ctx: StageContext, names: list[str]) -> None:
+    """More views than the models' configs were trained for is bad input (exit 2)."""
+    from rpg_cli.stages.model_configs import recon_config, shape_config
+
+    n = len(params.images)
+    if n == 0:
+        return
+    if "reconstruct" in names and params.cloud is None and params.gt_points is None:
+        rc = recon_config(ctx)
+        if n > rc.max_views:
+            raise InputError(
+                f"--views: {n} views selected but the reconstruction model ({ctx.recon_folder}) supports at most {rc.max_views}"
+            )
+    if any(s in names for s in ("invert", "denoise")):
+        sc = shape_config(ctx)
+        if params.diffusion == "multi" and sc.multiview and n > sc.max_views:
+            raise InputError(
+                f"--views: {n} views selected but the multi-view DiT ({ctx.shape_folder}) supports at most "
+                f"{sc.max_views}; select fewer views or pass --diffusion single"
+            )
 
 
 def _need(result: RunResult, wd: WorkDir, name: str, key: str) -> Artifact:

@@ -129,12 +129,16 @@ def execute(
     outputs: dict[str, str] = {}
     arts = result.artifacts
     if output is not None and "extract" in arts:
-        from rpg_cli.cache import atomic_write_bytes
+        from rpg_cli.cache import atomic_write_bytes, remove_dead_temporaries
         from rpg_cli.io.mesh import mesh_bytes
 
         v = np.asarray(arts["extract"]["vertices"], np.float32)
         f = np.asarray(arts["extract"]["faces"], np.int64)
-        atomic_write_bytes(output, mesh_bytes(v, f, fmt))
+        remove_dead_temporaries(output)  # a killed earlier run's half-written mesh
+        try:
+            atomic_write_bytes(output, mesh_bytes(v, f, fmt))
+        except OSError as e:
+            raise InputError(f"{output}: cannot write the mesh ({e.strerror or e}); the work directory keeps every stage") from None
         outputs["mesh"] = str(output)
     if save_points is not None and "reconstruct" in arts:
         from rpg_cli.io.pointcloud import PointCloud, save_point_cloud

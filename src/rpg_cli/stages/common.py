@@ -97,4 +97,7 @@ class StageContext:
         return self._recon_model
 
     def progress(self, stage: str, completed: int, total: int) -> None:
+        from rpg_cli.cache import failpoint
+
+        failpoint(f"progress:{stage}")
         self.on_event(stage, "progress", {"completed": completed, "total": total})

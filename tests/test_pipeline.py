@@ -1,0 +1,110 @@
+"""The pipeline over the stage cache, with small random-weight models in the official layouts:
+what is recomputed when, `--until`, and identical bytes across cold runs."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from rpg_cli.cli.app import app
+from rpg_cli.pipeline import STAGE_NAMES, RunParams, run_pipeline
+
+from conftest import REAL
+
+OBJ = REAL / "1b81d3db" / "render_cond"
+VIEWS = (9, 18)
+
+
+@pytest.fixture(scope="module")
+def base(random_models) -> RunParams:
+    shape, recon = random_models
+    return RunParams(
+        images=tuple(str(OBJ / f"{i:03d}.png") for i in VIEWS),
+        view_ids=VIEWS,
+        weights=str(shape),
+        recon_weights=str(recon),
+        steps=2,
+        octree_resolution=32,
+    )
+
+
+def computed(result) -> list[str]:
+    return [r.stage for r in result.records if not r.cached]
+
+
+def test_stage_order_is_the_method():
+    assert STAGE_NAMES == ("segment", "reconstruct", "select", "encode", "invert", "modulate", "denoise", "extract")
+
+
+def test_rerun_and_parameter_ownership(base, tmp_path):
+    wd = tmp_path / "w"
+    first = run_pipeline(base, wd)
+    assert computed(first) == list(STAGE_NAMES)
+    nfe = {r.stage: r.nfe for r in first.records}
+    assert nfe["invert"] == 2 * 2  # order 2 × 2 steps, guidance 1
+    assert nfe["denoise"] == 2 * 2 * 2  # twice that with classifier-free guidance
+    assert computed(run_pipeline(base, wd)) == []
+    # the seed, c_min and the mapping belong to modulate: the inversion is never redone
+    for change in ({"seed": 1}, {"c_min": 0.3}, {"mapping": "sigmoid"}):
+        assert computed(run_pipeline(replace(base, **change), wd)) == ["modulate", "denoise", "extract"], change
+    assert computed(run_pipeline(replace(base, octree_resolution=40), wd)) == ["extract"]
+    assert computed(run_pipeline(replace(base, guidance=3.0), wd)) == ["denoise", "extract"]
+    # every configuration kept its own artifacts: going back computes nothing
+    assert computed(run_pipeline(replace(base, seed=1), wd)) == []
+    # --force recomputes from a stage on
+    assert computed(run_pipeline(base, wd, force="invert")) == ["invert", "modulate", "denoise", "extract"]
+
+
+def test_until_stops_and_random_init_skips_inversion(base, tmp_path):
+    res = run_pipeline(base, tmp_path / "u", until="encode")
+    assert [r.stage for r in res.records] == ["segment", "reconstruct", "select", "encode"]
+    assert not list((tmp_path / "u").glob("*_invert.*.npz"))
+    res = run_pipeline(replace(base, init="random"), tmp_path / "u", until="modulate")
+    assert [r.stage for r in res.records] == ["segment", "reconstruct", "modulate"]
+    assert computed(res) == ["modulate"]
+
+
+def test_modulated_noise_follows_the_table(base, tmp_path):
+    wd = tmp_path / "m"
+    inv = run_pipeline(replace(base, init="interp"), wd, until="modulate").artifacts
+    T = inv["modulate"]["z_noise"].shape[0]
+    Q = inv["invert"]["z_inv"].shape[0]
+    assert Q == T // 2 and list(inv["modulate"]["token_split"]) == [Q, T - Q]
+    pad = run_pipeline(replace(base, init="pad"), wd, until="modulate")
+    assert computed(pad) == ["modulate"]  # pad shares encode + inversion with interp
+    z_pad = pad.artifacts["modulate"]["z_noise"]
+    np.testing.assert_array_equal(z_pad[:Q], inv["invert"]["z_inv"])
+    np.testing.assert_array_equal(z_pad[Q:], inv["modulate"]["z_noise"][Q:])  # same random draw R
+    full = run_pipeline(replace(base, init="inv"), wd, until="modulate")
+    assert "select" in computed(full) and full.artifacts["invert"]["z_inv"].shape[0] == T
+
+
+def test_two_cold_runs_give_identical_bytes(base, tmp_path):
+    runner = CliRunner()
+    outs = []
+    for name in ("a", "b"):
+        out = tmp_path / f"{name}.ply"
+        args = [
+            "reconstruct", str(OBJ), "-o", str(out), "--views", "9,18", "--steps", "2", "--octree-resolution", "32",
+            "--weights", base.weights, "--recon-weights", base.recon_weights, "-q",
+        ]
+        res = runner.invoke(app, args)
+        assert res.exit_code == 0, res.output
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1] and len(outs[0]) > 100
+
+
+def test_status_reports_a_run(base, tmp_path):
+    wd = tmp_path / "s"
+    run_pipeline(base, wd, until="select")
+    res = CliRunner().invoke(app, ["status", str(wd), "--json"])
+    assert res.exit_code == 0, res.output
+    import json
+
+    doc = json.loads(res.stdout)
+    assert [s["stage"] for s in doc["stages"]] == ["segment", "reconstruct", "select"]
+    assert {s["state"] for s in doc["stages"]} == {"done"}
