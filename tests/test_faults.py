@@ -244,8 +244,11 @@ def _damage(path: Path, how: str, wd: Path) -> None:
     elif how == "bitflip":  # one bit inside the array data: the zip CRC must catch it
         data = bytearray(path.read_bytes())
         with zipfile.ZipFile(path) as zf:
-            info = next(i for i in zf.infolist() if not i.filename.startswith("__header__"))
-        data[info.header_offset + 30 + len(info.filename) + info.extra.__len__() + 140] ^= 0x10
+            info = max((i for i in zf.infolist() if not i.filename.startswith("__header__")), key=lambda i: i.file_size)
+        off = info.header_offset
+        start = off + 30 + int.from_bytes(data[off + 26 : off + 28], "little") + int.from_bytes(data[off + 28 : off + 30], "little")
+        assert info.file_size > 200
+        data[start + info.file_size - 8] ^= 0x10  # in the last array element
         path.write_bytes(bytes(data))
     elif how == "version":
         a = read_artifact(path)

@@ -1,6 +1,6 @@
 """Benchmark the CPU renderer: 24 bench-protocol views of a ~50k-face mesh at 512², per backend.
 
-Usage: python tools/bench_render.py [--size 512] [--views 24] [--threads N]
+Usage: python tools/bench_render.py [--size 512] [--views 24] [--threads 1]   (0: torch default threads)
 Prints seconds per backend (wall and process CPU), plus a 128² training-size figure.
 """
 
@@ -21,12 +21,13 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--views", type=int, default=24)
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads while rendering (0 = leave as is)")
     a = ap.parse_args()
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    shape = make_shape("chair", 200_000)
-    v, f = shape.mesh(128)
+    for cat in ("car", "table", "mug"):  # the first test-split object with >= 50k faces at 128³
+        shape = make_shape(cat, 200_000)
+        v, f = shape.mesh(128)
+        if f.shape[0] >= 50_000:
+            break
     f = f[:50_000]
     world, _, _ = normalise_world(yup_to_world(v))
     cols = shape.vertex_colors(v)
@@ -37,7 +38,8 @@ def main() -> None:
         for backend in available_backends():
             render_views(world, f, cams.K[:1], cams.w2c[:1], size, size, vertex_colors=cols, backend=backend)
             t0, c0 = time.perf_counter(), time.process_time()
-            out = render_views(world, f, cams.K, cams.w2c, size, size, vertex_colors=cols, backend=backend)
+            out = render_views(world, f, cams.K, cams.w2c, size, size, vertex_colors=cols, backend=backend,
+                               threads=a.threads or None)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             px = sum(int(r.mask.sum()) for r in out)
             print(f"{backend:8s} {views} views @ {size}²: {wall:6.2f} s wall, {cpu:6.2f} s CPU "

@@ -135,9 +135,9 @@ _failpoint_hits: dict[str, int] = {}
 def failpoint(name: str) -> None:
     """Fault injection for the robustness suite (`tests/test_faults.py`, `tools/fault_inject.py`).
 
-    ``$RPG_FAILPOINT`` = ``[kill|int@]PATTERN[#N]``: at the N-th (default first) point whose name
-    matches the glob PATTERN, this process sends itself SIGKILL (``kill``, the default) or SIGINT
-    (``int``). Points: ``stage:<stage>`` (a stage starts computing), ``progress:<stage>`` (a stage's
+    ``$RPG_FAILPOINT`` = ``[kill|int|stop@]PATTERN[#N]``: at the N-th (default first) point whose
+    name matches the glob PATTERN, this process sends itself SIGKILL (``kill``, the default), SIGINT
+    (``int``) or SIGSTOP (``stop``: the test then acts while the run holds its lock). Points: ``stage:<stage>`` (a stage starts computing), ``progress:<stage>`` (a stage's
     inner loop reports progress), ``write:<file name>`` (half of a file is in its temporary file),
     ``rename:<file name>`` (complete and fsynced, not yet renamed), ``saved:<stage>`` (artifact
     renamed into place). Unset: a dictionary lookup, nothing else.
@@ -154,7 +154,8 @@ def failpoint(name: str) -> None:
         return
     hits = _failpoint_hits[spec] = _failpoint_hits.get(spec, 0) + 1
     if hits == int(nth or 1):
-        os.kill(os.getpid(), signal.SIGINT if action == "int" else signal.SIGKILL)
+        sig = {"int": signal.SIGINT, "stop": signal.SIGSTOP}.get(action, signal.SIGKILL)
+        os.kill(os.getpid(), sig)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -185,7 +186,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     _fsync_dir(path.parent)
 
 
-def _encode_npz(arrays: Mapping[str, np.ndarray], header: Mapping[str, Any]) -> bytes:
+def encode_npz(arrays: Mapping[str, np.ndarray], header: Mapping[str, Any]) -> bytes:
     """Serialise arrays + header to npz bytes, deterministically (fixed zip timestamps, sorted names)."""
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
@@ -204,7 +205,7 @@ def _encode_npz(arrays: Mapping[str, np.ndarray], header: Mapping[str, Any]) -> 
 
 
 def write_artifact(path: Path, arrays: Mapping[str, np.ndarray], header: Mapping[str, Any]) -> None:
-    atomic_write_bytes(Path(path), _encode_npz(arrays, header))
+    atomic_write_bytes(Path(path), encode_npz(arrays, header))
 
 
 def read_artifact(path: Path) -> Artifact:

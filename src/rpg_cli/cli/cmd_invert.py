@@ -7,14 +7,10 @@ import time
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import typer
 
-from rpg_cli.cache import atomic_write_bytes
 from rpg_cli.cli.common import emit_json, run_guarded
-from rpg_cli.cli.runner import check_output_path, execute, resolve_device
 from rpg_cli.errors import InputError
-from rpg_cli.pipeline import RunParams, default_workdir
 
 
 def invert(
@@ -48,6 +44,12 @@ def invert(
     """Invert your own point cloud to the DiT's noise (Noise-Pad + confidence interpolation)."""
 
     def body() -> None:
+        import numpy as np
+
+        from rpg_cli.cache import encode_npz, atomic_write_bytes
+        from rpg_cli.cli.runner import check_output_path, execute, resolve_device
+        from rpg_cli.pipeline import RunParams, default_workdir
+
         t0 = time.perf_counter()
         if not cloud.is_file():
             raise InputError(f"{cloud}: no such point-cloud file")
@@ -102,9 +104,7 @@ def invert(
             "token_split": np.asarray(mod["token_split"], np.int64),
             "params": np.frombuffer(_params_json(summary["params"]).encode(), dtype=np.uint8),
         }
-        from rpg_cli.cache import _encode_npz
-
-        atomic_write_bytes(output, _encode_npz(doc, {"stage": "rpg-invert"}))
+        atomic_write_bytes(output, encode_npz(doc, {"stage": "rpg-invert"}))
         summary["outputs"]["noise"] = str(output)
         summary["seconds_total"] = round(time.perf_counter() - t0, 3)
         if json_out:

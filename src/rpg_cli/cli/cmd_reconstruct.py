@@ -9,14 +9,6 @@ from typing import List, Optional
 import typer
 
 from rpg_cli.cli.common import emit_json, run_guarded
-from rpg_cli.cli.runner import (
-    FORMATS,
-    check_output_path,
-    execute,
-    resolve_device,
-    resolve_images,
-)
-from rpg_cli.pipeline import RunParams, default_workdir
 
 
 def reconstruct(
@@ -63,6 +55,10 @@ def reconstruct(
     """Turn a few unposed photos of an object into a complete mesh (segment → … → extract)."""
 
     def body() -> None:
+        # heavy imports (torch) only when the command runs, so `rpg --help` stays instant
+        from rpg_cli.cli.runner import check_output_path, execute, resolve_device, resolve_images
+        from rpg_cli.pipeline import RunParams, default_workdir
+
         t0 = time.perf_counter()
         out_fmt = check_output_path(output, fmt)
         files, view_ids = resolve_images(images, views)
@@ -128,4 +124,4 @@ def reconstruct(
     run_guarded(body, verbose=verbose)
 
 
-__all__ = ["reconstruct", "FORMATS"]
+__all__ = ["reconstruct"]

@@ -185,11 +185,29 @@ def raycast(intersector, vertices: Tensor, faces: Tensor, K: Tensor, w2c: Tensor
 def render_views(
     vertices, faces, Ks, w2cs, width: int, height: int,
     vertex_colors=None, face_colors=None, light: Light = Light(), smooth: bool = True, backend: str = "auto",
+    threads: Optional[int] = 1,
 ) -> list[RenderResult]:
     """Render one mesh from several cameras: Ks [N, 3, 3], w2cs [N, 4, 4]; see `render_mesh`.
 
-    Per-mesh work (normals, colours, the embree scene) is done once for all views.
+    Per-mesh work (normals, colours, the embree scene) is done once for all views. `threads`: torch
+    intra-op threads while rendering (restored afterwards; None keeps the current setting). The work
+    is many small vectorised ops, for which 1 thread measured fastest (tools/bench_render.py: 1.7 s vs
+    63 s for 24 views at 512² on a loaded 2-core machine).
     """
+    if threads is None:
+        return _render_views(vertices, faces, Ks, w2cs, width, height, vertex_colors, face_colors, light,
+                             smooth, backend)
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
+    try:
+        return _render_views(vertices, faces, Ks, w2cs, width, height, vertex_colors, face_colors, light,
+                             smooth, backend)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _render_views(vertices, faces, Ks, w2cs, width, height, vertex_colors, face_colors, light, smooth,
+                  backend) -> list[RenderResult]:
     vertices = torch.as_tensor(vertices, dtype=torch.float32)
     faces = torch.as_tensor(faces, dtype=torch.long)
     Ks = torch.as_tensor(Ks, dtype=torch.float32)
@@ -204,7 +222,7 @@ def render_views(
         raise ValueError(f"faces index vertices out of range [0, {vertices.shape[0]})")
     if backend not in ("auto", "zbuffer", "embree"):
         raise ValueError(f"backend must be auto, zbuffer or embree, got {backend!r}")
-    cls = _embree() if backend in ("auto", "embree") else None
+    cls = _embree() if backend == "embree" else None
     if backend == "embree" and cls is None:
         raise ValueError("backend 'embree' needs the embreex package (pip install embreex)")
     intersector = None
@@ -234,22 +252,23 @@ def render_views(
 def render_mesh(
     vertices, faces, K, w2c, width: int, height: int,
     vertex_colors=None, face_colors=None, light: Light = Light(), smooth: bool = True, backend: str = "auto",
+    threads: Optional[int] = 1,
 ) -> RenderResult:
     """Render a triangle mesh on the CPU.
 
     vertices [V, 3] (world), faces [F, 3], K [3, 3] (pixels), w2c [4, 4] OpenCV camera-from-world,
     vertex_colors [V, 3] or face_colors [F, 3] (RGB in [0, 1]; uint8 is divided by 255) or neither
     (uniform grey). `smooth` shades with interpolated vertex normals (the `normal` output stays the
-    face normal). `backend`: "zbuffer" (torch rasteriser), "embree" (ray casting, needs embreex) or
-    "auto" (embree when installed: ~5× faster visibility). Inputs may be NumPy or torch; see
-    `RenderResult` for the outputs.
+    face normal). `backend`: "zbuffer" (torch rasteriser; "auto" picks it: fastest by measurement,
+    tools/bench_render.py) or "embree" (ray casting through trimesh, needs the optional embreex).
+    Inputs may be NumPy or torch; see `RenderResult` for the outputs.
     """
     K = torch.as_tensor(K, dtype=torch.float32)
     w2c = torch.as_tensor(w2c, dtype=torch.float32)
     check_shape(K, "[3, 3]", "K")
     check_shape(w2c, "[4, 4]", "w2c")
     return render_views(vertices, faces, K[None], w2c[None], width, height, vertex_colors, face_colors,
-                        light, smooth, backend)[0]
+                        light, smooth, backend, threads)[0]
 
 
 def _shade(vertices, faces, K, w2c, depth, fid, fn_all, vn, vcol, fcol, light: Light) -> RenderResult:
