@@ -286,8 +286,11 @@ def test_damaged_artifact_is_reported_and_recomputed(random_models, reference, t
     assert len(warnings) == 1 and target.name in warnings[0] and "recomputing denoise" in warnings[0], res.output
     assert out.read_bytes() == reference[0]
     assert_cache_sound(wd)
-    # the recomputed artifact is the reference's, byte for byte
-    assert target.read_bytes() == artifact(reference[1], "06_denoise").read_bytes()
+    # the recomputed artifact holds the reference's arrays exactly (its header differs: timings)
+    new, ref = read_artifact(target), read_artifact(artifact(reference[1], "06_denoise"))
+    assert sorted(new.arrays) == sorted(ref.arrays)
+    for name in ref.arrays:
+        np.testing.assert_array_equal(new[name], ref[name])
 
 
 def test_stale_temporaries_and_a_broken_chain_record_are_harmless(random_models, reference, tmp_path):
@@ -342,26 +345,29 @@ def test_readonly_work_dir_refuses(random_models, tmp_path, readonly_dir):
     assert res.exit_code == 2 and "not writable" in one_line_error(res)
 
 
-@pytest.mark.parametrize("cached", [6, 8], ids=["artifact", "mesh"])
-def test_full_disk_is_one_line_and_loses_nothing(random_models, reference, tmp_path, monkeypatch, cached):
-    """fsync fails with ENOSPC (a full disk): exit 2, one line naming the file, no temporary left,
-    the artifacts already written survive; with space again the rerun finishes, identical."""
+@pytest.mark.parametrize(
+    "cached,victim,named",
+    [(6, ".06_denoise.", "06_denoise"), (8, ".last_chain.json.", "last_chain.json"), (8, ".out.ply.", "out.ply")],
+    ids=["artifact", "record", "mesh"],
+)
+def test_full_disk_is_one_line_and_loses_nothing(random_models, reference, tmp_path, monkeypatch, cached, victim, named):
+    """fsync of a temporary file fails with ENOSPC (a full disk): exit 2, one line naming the file, no
+    temporary left, the artifacts already written survive; with space again the rerun finishes, identical."""
     wd = seeded_workdir(reference, tmp_path / "w.rpg", cached)
     out = tmp_path / "out.ply"
     real_fsync = os.fsync
 
     def full(fd):
-        if os.path.isdir(f"/proc/self/fd/{fd}") or os.path.realpath(f"/proc/self/fd/{fd}").endswith(".tmp"):
-            if not os.path.isdir(f"/proc/self/fd/{fd}"):
-                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        name = os.path.basename(os.path.realpath(f"/proc/self/fd/{fd}"))
+        if name.startswith(victim) and name.endswith(".tmp"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return real_fsync(fd)
 
     monkeypatch.setattr(os, "fsync", full)
     res = invoke(tiny_args(random_models, out, wd))
     assert res.exit_code == 2, res.output
     line = one_line_error(res)
-    assert "No space left on device" in line
-    assert ("out.ply" if cached == 8 else "06_denoise") in line
+    assert "No space left on device" in line and named in line, line
     assert not out.exists()
     no_temporaries(wd, tmp_path)
     assert len(list(wd.glob("*.npz"))) == cached

@@ -344,10 +344,15 @@ class WorkDir:
         doc = {"chain": chain, **(dict(extra) if extra else {})}
         data = json.dumps(doc, indent=1, sort_keys=True, default=_json_default).encode()
         chains = self.path / "chains"
-        chains.mkdir(exist_ok=True)
         last_key = chain[-1]["key"] if chain else "empty"
-        atomic_write_bytes(chains / f"{last_key[:12]}.json", data)
-        atomic_write_bytes(self.path / "last_chain.json", data)
+        target = chains / f"{last_key[:12]}.json"
+        try:
+            chains.mkdir(exist_ok=True)
+            atomic_write_bytes(target, data)
+            target = self.path / "last_chain.json"
+            atomic_write_bytes(target, data)
+        except OSError as e:
+            raise InputError(f"{target}: cannot record the run ({e.strerror or e})") from None
 
     def last_chain(self) -> dict[str, Any] | None:
         return _read_json(self.path / "last_chain.json", self.warn)

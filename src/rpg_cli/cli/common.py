@@ -38,7 +38,7 @@ def run_guarded(fn: Callable[[], Any], verbose: bool = False) -> Any:
     except InputError as e:
         fail(str(e), EXIT_INPUT)
     except KeyboardInterrupt:
-        CONSOLE.print("[bold yellow]interrupted:[/] stopped cleanly; rerun the same command to resume")
+        CONSOLE.print("[bold yellow]interrupted:[/] stopped cleanly; rerun the same command to resume", soft_wrap=True)
         raise typer.Exit(EXIT_INTERRUPTED)
     except MemoryError:
         fail("out of memory; try a lower --octree-resolution or fewer views", EXIT_INTERNAL)

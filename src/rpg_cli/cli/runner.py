@@ -122,7 +122,7 @@ def execute(
             check_output_path(extra.with_suffix(".glb"), None)
 
     def warn(msg: str) -> None:
-        CONSOLE.print(f"[bold yellow]warning:[/] {msg}")
+        CONSOLE.print(f"[bold yellow]warning:[/] {' '.join(str(msg).split())}", soft_wrap=True)
 
     with _Progress(quiet) as prog:
         result = run_pipeline(params, workdir, force=force, until=until, stages=stages, on_event=prog, warn=warn)

@@ -8,6 +8,7 @@ spanning ±0.9999, centred) by scaling the query points, so `Shape.sdf` and `Sha
 
 from __future__ import annotations
 
+import contextlib
 import math
 import random
 from dataclasses import dataclass, field
@@ -33,6 +34,21 @@ PALETTE = [
 
 
 # --- grid evaluation ------------------------------------------------------------------------------
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """Temporarily set torch's intra-op threads (None: leave as is). Grid SDF evaluation is many
+    mid-sized elementwise ops; 1 thread measured ~10× faster than 2 on the shared 2-core machine."""
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def eval_chunked(fn: Callable[[Tensor], Tensor], pts: Tensor, chunk: int = 262_144) -> Tensor:
     """fn over `pts` [M, 3] in chunks -> [M]."""
     if pts.shape[0] <= chunk:
@@ -131,14 +147,16 @@ class Shape:
         """[V, 3] canonical points -> [V, 3] RGB in [0, 1] (the colour of their part)."""
         return self.part_colors[self.part_id(vertices)]
 
-    def mesh(self, resolution: int = 128) -> tuple[Tensor, Tensor]:
+    def mesh(self, resolution: int = 128, threads: int | None = 1) -> tuple[Tensor, Tensor]:
         """Watertight marching-cubes mesh on [-1.02, 1.02]³ at `resolution` cells per axis.
 
         Returns vertices [V, 3] float32 (canonical, Y-up) and faces [F, 3] int64 (outward winding).
+        `threads`: torch threads while sampling the grid (see `torch_threads`).
         """
         lo = torch.full((3,), -GRID_BOUND)
         hi = torch.full((3,), GRID_BOUND)
-        vol = sample_grid(self._canon, lo, hi, resolution)
+        with torch_threads(threads):
+            vol = sample_grid(self._canon, lo, hi, resolution)
         v, f = marching_cubes(vol, lo, hi)
         return torch.from_numpy(v), torch.from_numpy(f)
 
@@ -177,7 +195,8 @@ def build_shape(category: str, seed: int, parts: list[Part], bounds_resolution: 
     side = float((hi - lo).max())  # cubic cells keep the bounds estimate equally accurate on each axis
     mid = (lo + hi) / 2
     lo, hi = mid - side / 2, mid + side / 2
-    vol = sample_grid(shape._raw, lo, hi, bounds_resolution)
+    with torch_threads(1):
+        vol = sample_grid(shape._raw, lo, hi, bounds_resolution)
     v, _ = marching_cubes(vol, lo, hi)
     vmin, vmax = torch.from_numpy(v.min(0)), torch.from_numpy(v.max(0))
     shape.center = (vmin + vmax) / 2

@@ -40,7 +40,7 @@ def look_at_w2c(eye: Any, target: Any = None, up: Any = None) -> np.ndarray:
     return w2c
 
 
-def _view_cameras(size: int) -> tuple[np.ndarray, list[np.ndarray]]:
+def four_view_cameras(size: int) -> tuple[np.ndarray, list[np.ndarray]]:
     f = 0.5 * size / math.tan(math.radians(FOV_DEG) / 2)
     K = np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]])
     el = math.radians(ELEVATION_DEG)
@@ -76,7 +76,7 @@ def error_figure(
     if not str(path).lower().endswith(".png"):
         raise InputError(f"--figure: {path}: must be a .png file")
     colors = error_colormap(e, vmax)
-    K, cams = _view_cameras(size)
+    K, cams = four_view_cameras(size)
     panels = []
     for w2c in cams:
         r = render_mesh(v, f, K.astype(np.float32), w2c.astype(np.float32), size, size, vertex_colors=colors)

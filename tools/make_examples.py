@@ -1,0 +1,41 @@
+"""Write examples/: test-split procedural objects rendered with the bench protocol (24 views, 256²).
+
+Usage: python tools/make_examples.py [--out examples] [--size 256] [--resolution 96]
+Reproducible: the objects, cameras (seed 0) and renders are deterministic. Each object becomes
+examples/<category>_<seed>/render_cond/ (000–023.png, transforms.json, mesh.ply = the GT mesh).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from rpg_cli.corpus import make_shape, split_of
+from rpg_cli.render import write_render_cond
+
+OBJECTS = [("chair", 200_001), ("vase", 200_002), ("car", 200_003), ("lamp", 200_004)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "examples")
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--resolution", type=int, default=96, help="marching-cubes resolution of the GT mesh")
+    a = ap.parse_args()
+    total = 0
+    for category, seed in OBJECTS:
+        assert split_of(seed) == "test", (category, seed)
+        t0 = time.perf_counter()
+        shape = make_shape(category, seed)
+        v, f = shape.mesh(a.resolution)
+        rc = write_render_cond(a.out / f"{category}_{seed}", v, f, views=24, protocol="bench", size=a.size,
+                               seed=0, colors=shape.vertex_colors(v))
+        size = sum(p.stat().st_size for p in rc.iterdir())
+        total += size
+        print(f"{rc}: {len(f)} faces, {size / 1e6:.2f} MB, {time.perf_counter() - t0:.1f} s")
+    print(f"total {total / 1e6:.2f} MB")
+
+
+if __name__ == "__main__":
+    main()
