@@ -30,12 +30,14 @@ but not the device or paths. Files in the output folder (all written atomically)
 from __future__ import annotations
 
 import csv
+import fcntl
 import hashlib
 import io
 import json
 import math
 import os
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -43,7 +45,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from rpg_cli.cache import atomic_write_bytes, file_digest
-from rpg_cli.errors import InputError
+from rpg_cli.errors import CacheLockedError, InputError
 from rpg_cli.pipeline import INITS, MAPPINGS, STAGE_NAMES, RunParams, run_pipeline
 
 BENCH_VERSION = 1
@@ -409,6 +411,22 @@ def _check_out(out: Path) -> None:
         raise InputError(f"-o {out}: is not writable")
 
 
+@contextmanager
+def _locked(out: Path):
+    """Hold `OUT/.bench.lock` (fcntl; dies with the process): one bench or merge writes a folder at a time."""
+    fd = os.open(Path(out) / ".bench.lock", os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise CacheLockedError(f"-o {out}: another `rpg bench` is writing this output folder") from None
+    try:
+        yield
+    finally:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
 def run_bench(spec: BenchSpec, on_event: Event | None = None) -> BenchResult:
     """Run every missing row of `spec` (this shard's objects × configurations), then write the outputs.
 
@@ -416,8 +434,12 @@ def run_bench(spec: BenchSpec, on_event: Event | None = None) -> BenchResult:
     ("row_start", {object, configuration}), ("stage", {stage, event, info}) for each pipeline event,
     ("row", {row, skipped}) when a row is finished or skipped.
     """
-    emit = on_event or (lambda *a: None)
     _check_out(spec.out)
+    with _locked(spec.out):
+        return _run_bench(spec, on_event or (lambda *a: None))
+
+
+def _run_bench(spec: BenchSpec, emit: Event) -> BenchResult:
     objects, planned = plan(spec)
     out = Path(spec.out)
     store = {r["key"]: r for r in _read_jsonl(out / ROWS_JSONL) if "key" in r}
@@ -755,6 +777,12 @@ def merge_outputs(shards: Sequence[str | Path], out: str | Path, grid_objects: i
     if out.resolve() in {Path(s).resolve() for s in shards}:
         raise InputError(f"-o {out}: must differ from the merged folders")
     _check_out(out)
+    with _locked(out):
+        return _merge(shards, manifests, out, grid_objects)
+
+
+def _merge(shards: Sequence[str | Path], manifests: list[dict[str, Any]], out: Path, grid_objects: int) -> BenchResult:
+    first = manifests[0]
     by_key: dict[str, dict[str, Any]] = {}
     roots: dict[str, Path] = {}
     objects: set[str] = set()
