@@ -34,10 +34,10 @@ if [[ -z "${SLURM_ARRAY_TASK_ID:-}" ]]; then
     ARRAY_ID=$(sbatch --parsable --array=0-$((N - 1)) "$0" "$DATASET" "$OUT" "$N" "$@")
     SHARDS=()
     for ((i = 0; i < N; i++)); do SHARDS+=("$OUT/shard-$i"); done
-    sbatch --parsable --job-name=rpg-bench-merge --dependency=afterok:"$ARRAY_ID" \
+    MERGE_ID=$(sbatch --parsable --job-name=rpg-bench-merge --dependency=afterok:"$ARRAY_ID" \
         --ntasks=1 --cpus-per-task=2 --time=00:30:00 --output="$OUT/merge-%j.log" \
-        --wrap "rpg bench --merge ${SHARDS[*]} -o $OUT/merged --json > $OUT/merged.json"
-    echo "submitted array $ARRAY_ID ($N shards) and its merge job; results in $OUT/merged/"
+        --wrap "rpg bench --merge ${SHARDS[*]} -o $OUT/merged --json > $OUT/merged.json")
+    echo "submitted array $ARRAY_ID ($N shards) and merge job $MERGE_ID; results in $OUT/merged/"
     exit 0
 fi
 

@@ -312,7 +312,7 @@ def test_bad_weights_are_refused_naming_the_file(models, tmp_path, case):
     named = None
     if case == "no_shape_folder":
         shutil.rmtree(shape)
-        named = str(shape)
+        named = f"{shape}: shape weights folder not found"
     elif case == "no_shape_checkpoint":
         ck = _shape_ckpt(shape)
         ck.unlink()
@@ -417,13 +417,18 @@ def test_eval_missing_and_garbage_files(tmp_path):
     pred = tmp_path / "p.npy"
     np.save(pred, _sphere())
     assert_refused(run_cli(["eval", pred, gt]), "gt.glb")
-    assert_refused(run_cli(["eval", tmp_path / "none.ply", gt]), "none.ply")
+    import trimesh
+
+    good = tmp_path / "good.ply"
+    trimesh.creation.icosphere(subdivisions=2).export(good)
+    assert_refused(run_cli(["eval", tmp_path / "none.ply", good]), "none.ply")
+    assert_refused(run_cli(["eval", pred, tmp_path / "none.obj"]), "none.obj")
 
 
 # -- must work ---------------------------------------------------------------------------------------
 def _exif_rotated(i: int) -> bytes:
     """View i stored rotated 90° with EXIF Orientation 6 (display: rotate it back)."""
-    im = on_white(rgba_view(i)).transpose(Image.Transpose.ROTATE_90)
+    im = on_white(rgba_view(i)).crop((0, 56, 512, 456)).transpose(Image.Transpose.ROTATE_90)  # stored 400 x 512
     exif = Image.Exif()
     exif[0x0112] = 6
     return jpeg_bytes(im, exif=exif.tobytes())
@@ -457,29 +462,39 @@ def test_unusual_but_valid_images_reconstruct(models, tmp_path):
 
     (seg,) = (tmp_path / "m.rpg").glob("00_segment.*.npz")
     art = read_artifact(seg)
-    sizes = {tuple(s) for s in np.asarray(art["sizes"]).tolist()} if "sizes" in art else None
-    if sizes is not None:  # [H, W] per view, after EXIF rotation: the rotated JPEG is upright again
-        assert (300, 384) in sizes and (512, 512) in sizes
+    sizes = [tuple(s) for s in np.asarray(art["original_sizes"]).tolist()]  # [H, W] per view, EXIF applied
+    assert sorted(sizes) == sorted([(512, 512), (512, 512), (300, 384), (400, 512)])  # EXIF: upright 512 x 400
 
 
 def test_huge_jpeg_is_downscaled_with_bounded_memory(models, tmp_path):
-    """A 20000 x 20000 JPEG (400 MP) decodes through DCT scaling: its segment stage runs and the
-    process's peak memory grows by far less than the 400 MB of one decoded 8-bit plane."""
-    import resource
+    """A 20000 x 20000 JPEG (400 MP; 400 MB as one decoded 8-bit plane, 1.2 GB as RGB) decodes
+    through DCT scaling: loading it in a fresh process peaks far below one full plane, and the
+    segment stage of a run on it works."""
+    import subprocess
+    import sys
 
     d = tmp_path / "huge"
     d.mkdir()
-    (d / "big.jpg").write_bytes(huge_jpeg())
-    assert (d / "big.jpg").stat().st_size < 8 << 20
+    big = d / "big.jpg"
+    big.write_bytes(huge_jpeg())
+    assert big.stat().st_size < 8 << 20
+    probe = (
+        "import resource, sys; from rpg_cli.io.images import load_image; "
+        "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss; "
+        "im = load_image(sys.argv[1], max_side=2048); "
+        "print(im.rgb.shape[0], im.rgb.shape[1], im.original_size[0], "
+        "resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base)"
+    )
+    r = subprocess.run([sys.executable, "-c", probe, str(big)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    h, w, orig_w, grown_kib = map(int, r.stdout.split())
+    assert (h, w, orig_w) == (2048, 2048, 20000)
+    assert grown_kib < 120 * 1024, f"decoding grew the peak RSS by {grown_kib / 1024:.0f} MiB"
     shutil.copy(OBJ / "009.png", d / "small.png")
     out = tmp_path / "m.ply"
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB
     res = run_cli(recon_args(models, d, out, "--until", "segment"))
-    grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
     assert res.exit_code == 0, res.output
-    assert grown < 300 * 1024, f"peak RSS grew by {grown / 1024:.0f} MiB"
     from rpg_cli.cache import read_artifact
 
     (seg,) = (tmp_path / "m.rpg").glob("00_segment.*.npz")
-    art = read_artifact(seg)
-    assert [20000, 20000] in np.asarray(art["sizes"]).tolist()
+    assert [20000, 20000] in np.asarray(read_artifact(seg)["original_sizes"]).tolist()

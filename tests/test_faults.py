@@ -237,6 +237,29 @@ def test_sigint_is_clean_and_a_concurrent_run_refuses(random_models, reference, 
     resume_and_compare(random_models, reference, out, wd)
 
 
+def test_sigint_at_a_random_moment_is_130_or_complete(random_models, reference, tmp_path):
+    """A real SIGINT from outside while torch computes: either a clean stop (130, one line, nothing
+    partial) or, when it lands after the work is done, a normal exit with the right mesh; never death
+    by signal (CPython does that to a plain KeyboardInterrupt seen inside pybind11 calls)."""
+    rng = random.Random(int(os.environ.get("RPG_FAULTS_SEED", "0")) + 1)
+    wd = seeded_workdir(reference, tmp_path / "w.rpg", 4)
+    out = tmp_path / "out.ply"
+    proc = spawn(random_models, out, wd, None)
+    t_end = time.monotonic() + 120
+    while not _lock_held(wd / ".lock") and proc.poll() is None and time.monotonic() < t_end:
+        time.sleep(0.02)
+    time.sleep(rng.uniform(0.0, 0.8))
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode in (0, 130), (proc.returncode, err)
+    assert "Traceback" not in err
+    if proc.returncode == 130:
+        assert [ln for ln in err.splitlines() if ln.strip()] == [ln for ln in err.splitlines() if "interrupted" in ln]
+        assert not out.exists()
+        no_temporaries(wd, tmp_path)
+    resume_and_compare(random_models, reference, out, wd)
+
+
 # -- a damaged cache -----------------------------------------------------------------------------------
 def _damage(path: Path, how: str, wd: Path) -> None:
     if how == "truncated":

@@ -39,7 +39,8 @@ from rpg_cli.geometry.fps import farthest_point_sample
 from rpg_cli.geometry.knn import knn_mean_confidence
 from rpg_cli.geometry.plucker import patch_ray_embedding
 from rpg_cli.geometry.unproject import depth_to_world_points
-from rpg_cli.mesh.marching import EmptySurfaceError, extract_mesh
+from rpg_cli.mesh.marching import EmptySurfaceError, extract_mesh, remove_floaters
+from rpg_cli.stages.extract import FLOATER_FRACTION
 from rpg_cli.mesh.volume import decode_dense
 from rpg_cli.metrics import evaluate_points, nearest_distances, sample_surface
 from rpg_cli.models.hunyuan.loader import from_pretrained as load_shape
@@ -88,6 +89,7 @@ def mesh_points(vae, z: torch.Tensor, res: int, n: int = 20000) -> np.ndarray | 
         return None
     if f.shape[0] == 0:
         return None
+    v, f = remove_floaters(v, f, keep=FLOATER_FRACTION)  # as the pipeline's extract stage
     pts, _ = sample_surface(v.numpy(), f.numpy(), n=n, seed=0)
     return pts
 
@@ -240,7 +242,12 @@ def main() -> None:
             if vg is not None:
                 vrows = resample(rows_with_normals(vg["points"], vg["normals"]), pc, seed)
                 sources["vggt"] = (vrows, vg["points"], vg["conf"])
+            ctx_src = {"gt": ctx}
+            if vg is not None:
+                w_pred = torch.cat([vg["w2c"], torch.tensor([[[0, 0, 0, 1.0]]]).expand(vg["w2c"].shape[0], 1, 4)], 1)
+                ctx_src["vggt"] = context_for(shape, views, vj, w_pred)  # predicted cameras, as the pipeline
             for src, (rows, pts, conf) in sources.items():
+                ctx = ctx_src[src]
                 z_t, _ = encode(vae, rows, T)
                 z_h, q_h = encode(vae, rows, T // 2)
                 inv_t = invert_tokens(shape, ctx, z_t * scale, args.steps)
@@ -252,10 +259,9 @@ def main() -> None:
                          "pad": modulate(inv_h, None, R_noise, "pad"),
                          "interp": modulate(inv_h, alpha, R_noise, "interp")}
                 for name, xn in inits.items():
-                    if name == "random" and src == "vggt":
-                        continue  # identical to the gt-source random run
                     x = generate(shape, ctx, xn, args.steps, args.guidance)
                     add(f"ablation_{src}_{name}", metric(mesh_points(vae, x / scale, args.res), gt_rel, 0.1))
+        ctx = ctx_src["gt"] if "ablation" in secs and i < args.ablation_shapes else ctx
         if "inversion" in secs and i < 10:
             z, _ = encode(vae, full_rows, T)
             zs = z * scale
@@ -272,6 +278,14 @@ def main() -> None:
     res.update({k: summarize(v) for k, v in acc.items()})
     res["wall_s"] = round(time.time() - t0, 1)
     C.write_json(OUT, res)
+    import ship_tiny
+
+    shape_keys = [k for k in res if not k.startswith("vggt")]
+    ship_tiny._merge_training_json(ship_tiny.SHAPE_DIR / "hunyuan3d-dit-v2-1" / "training.json", "eval",
+                                   {k: res[k] for k in shape_keys})
+    if (ship_tiny.VGGT_DIR / "training.json").exists() or "vggt" in res:
+        ship_tiny._merge_training_json(ship_tiny.VGGT_DIR / "training.json", "eval",
+                                       {k: res[k] for k in ("setup", "vggt", "wall_s") if k in res})
     print(json.dumps(res, indent=1))
 
 

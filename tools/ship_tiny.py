@@ -66,9 +66,12 @@ def ship_shape() -> None:
         "dit_trained": dit_meta is not None,
         "training": {
             **CORPUS,
-            "vae": {"steps": int(vae_meta["step"]), "wall_s": round(float(vae_meta["elapsed"]), 1),
+            "vae": {"steps": int(vae_meta["step"]) + int(vae_meta.get("base", {}).get("step", 0)),
+                    "decoder_only_finetune_steps": int(vae_meta["step"]) if "base" in vae_meta else 0,
+                    "wall_s": round(float(vae_meta["elapsed"]) + float(vae_meta.get("base", {}).get("elapsed", 0)), 1),
                     "final_l1_ema": round(float(vae_meta["rec_ema"]), 5), "shapes": int(vae_meta["shapes"]),
-                    "latent_std": round(float(vae_meta["latent_std"]), 5)},
+                    "latent_std": round(float(vae_meta["latent_std"]), 5),
+                    "loss": "L1 to clamp(10 sdf, -1, 1) + 1e-5 KL; half full clouds, half 1-4-view partial clouds"},
             "dit": None if dit_meta is None else {
                 "steps": int(dit_meta["step"]), "wall_s": round(float(dit_meta["elapsed"]), 1),
                 "final_mse_ema": round(float(dit_meta["loss_ema"]), 5), "shapes": int(dit_meta["shapes"]),

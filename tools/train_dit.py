@@ -60,20 +60,43 @@ def cond_inputs(rgba: np.ndarray, K: np.ndarray) -> tuple[torch.Tensor, torch.Te
     return img, crop_intrinsics(torch.from_numpy(K).float(), box, IMAGE_SIZE)
 
 
+IMG_CACHE = C.RUNS / "dit" / "cache_images.pt"
+
+
+@torch.no_grad()
+def build_image_cache() -> dict:
+    """DINO inputs (fp16) and their intrinsics for every training view; independent of the VAE."""
+    if IMG_CACHE.exists():
+        return torch.load(IMG_CACHE, weights_only=False)
+    views = load_views("train")
+    imgs, Ks = [], []
+    for vi in range(views["rgba"].shape[0]):
+        vi_imgs, vi_K = [], []
+        for v in range(views["rgba"].shape[1]):
+            img, Kc = cond_inputs(views["rgba"][vi, v], views["K"][vi, v])
+            vi_imgs.append(img.half())
+            vi_K.append(Kc)
+        imgs.append(torch.stack(vi_imgs))
+        Ks.append(torch.stack(vi_K))
+    out = dict(imgs=torch.stack(imgs), K=torch.stack(Ks), w2c=torch.from_numpy(views["w2c"]).float(),
+               seed=torch.from_numpy(views["seed"]))
+    C.save_ckpt(IMG_CACHE, **out)
+    return out
+
+
 @torch.no_grad()
 def build_cache(vae: ShapeVAE, scale: float) -> dict:
-    """Latents of the 4 quarter-turn rotations of every shape with views, DINO inputs of every view."""
+    """Latents of the 4 quarter-turn rotations of every shape with views + the image cache."""
     geo = C.GeoData("train")
-    views = load_views("train")
+    img = build_image_cache()
     seed_to_geo = {int(s): i for i, s in enumerate(geo.cat["seed"])}
-    keep = [i for i, s in enumerate(views["seed"]) if int(s) in seed_to_geo]
+    keep = [i for i, s in enumerate(img["seed"].tolist()) if int(s) in seed_to_geo]
     pc, T = vae.config.pc_size, vae.config.num_latents
     lat = []
-    imgs, Ks = [], []
     for vi in keep:
-        gi = seed_to_geo[int(views["seed"][vi])]
-        surf = geo.cat["surf"][gi].astype(np.float32)
-        rng = np.random.default_rng(int(views["seed"][vi]))
+        seed = int(img["seed"][vi])
+        surf = geo.cat["surf"][seed_to_geo[seed]].astype(np.float32)
+        rng = np.random.default_rng(seed)
         rows = C.surface_rows(surf[rng.choice(surf.shape[0], pc, replace=False)])
         per = []
         for j in range(4):
@@ -84,15 +107,8 @@ def build_cache(vae: ShapeVAE, scale: float) -> dict:
             q = C.fps_rows(r, T, 0)
             per.append(vae.encode(r[None], q[None])[0] * scale)
         lat.append(torch.stack(per))
-        vi_imgs, vi_K = [], []
-        for v in range(views["rgba"].shape[1]):
-            img, Kc = cond_inputs(views["rgba"][vi, v], views["K"][vi, v])
-            vi_imgs.append(img.half())
-            vi_K.append(Kc)
-        imgs.append(torch.stack(vi_imgs))
-        Ks.append(torch.stack(vi_K))
-    return dict(lat=torch.stack(lat), imgs=torch.stack(imgs), K=torch.stack(Ks),
-                w2c=torch.from_numpy(views["w2c"][keep]).float(), seed=torch.from_numpy(views["seed"][keep]))
+    k = torch.tensor(keep)
+    return dict(lat=torch.stack(lat), imgs=img["imgs"][k], K=img["K"][k], w2c=img["w2c"][k], seed=img["seed"][k])
 
 
 def sample_condition(cache: dict, idx: np.ndarray, n_views: int, rng: np.random.Generator
@@ -134,9 +150,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--export-every", type=float, default=300.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--image-cache-only", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
+    if args.image_cache_only:
+        build_image_cache()
+        return
     vae_export = torch.load(C.RUNS / "vae" / "export.pt", weights_only=False)
     vae = ShapeVAE(**vae_export["params"]).eval()
     vae.load_state_dict(vae_export["state_dict"])

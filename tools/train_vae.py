@@ -92,8 +92,19 @@ def latent_std(vae: ShapeVAE, data: C.GeoData, n: int = 48, seed: int = 123) -> 
     return float(torch.cat(zs).std())
 
 
+FROZEN_SCALE: list[float] = []
+"""Set in --decoder-only mode: the encoder is frozen, so the shipped scale_factor (and with it the DiT's
+latent space) must stay exactly the one the DiT was trained with."""
+
+
+BASE_META: dict = {}
+"""--decoder-only: the metadata of the full-VAE training the fine-tune starts from."""
+
+
 def export(vae: ShapeVAE, data: C.GeoData, meta: dict) -> None:
-    std = latent_std(vae, data)
+    if BASE_META:
+        meta = dict(meta, base=dict(BASE_META))
+    std = 1.0 / FROZEN_SCALE[0] if FROZEN_SCALE else latent_std(vae, data)
     params = dict(C.VAE_PARAMS, scale_factor=1.0 / std)
     C.save_ckpt(EXPORT, params=params, state_dict=vae.state_dict(), meta=dict(meta, latent_std=std))
     C.log(LOG, f"exported step {meta['step']} latent_std {std:.4f}")
@@ -105,16 +116,39 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--n-sup", type=int, default=1536)
     ap.add_argument("--lr", type=float, default=6e-4)
-    ap.add_argument("--kl-weight", type=float, default=1e-3)
+    ap.add_argument("--kl-weight", type=float, default=1e-5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--export-every", type=float, default=300.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--decoder-only", action="store_true",
+                    help="fine-tune post_kl + transformer + geo_decoder on posterior means from runs/vae/export.pt "
+                         "with the encoder frozen (latents, scale_factor and the DiT stay valid)")
+    ap.add_argument("--init-from", default=None, help="warm-start weights (a ckpt.pt); optimizer starts fresh")
+    ap.add_argument("--logvar-bias", type=float, default=-8.0,
+                    help="initial pre_kl log-variance bias: a small posterior std from the start, so the "
+                         "sampled latents carry the encoder's signal (sigma = 1 at init drowns it)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     LOG.parent.mkdir(parents=True, exist_ok=True)
     vae = ShapeVAE(**C.VAE_PARAMS)
-    opt = torch.optim.AdamW(vae.parameters(), lr=args.lr, weight_decay=0.0)
+    global CKPT
+    if args.decoder_only:
+        x = torch.load(EXPORT, weights_only=False)
+        vae.load_state_dict(x["state_dict"])
+        FROZEN_SCALE.append(float(x["params"]["scale_factor"]))
+        BASE_META.update({k: v for k, v in x["meta"].items() if k != "base"})
+        CKPT = C.RUNS / "vae" / "ckpt_decoder.pt"
+        for mod in (vae.encoder, vae.pre_kl):
+            mod.requires_grad_(False)
+    elif args.init_from:
+        vae.load_state_dict(torch.load(args.init_from, weights_only=False)["model"])
+    with torch.no_grad():
+        e = vae.config.embed_dim
+        if not args.decoder_only:
+            vae.pre_kl.weight[e:] *= 0.01
+            vae.pre_kl.bias[e:] = args.logvar_bias
+    opt = torch.optim.AdamW([p for p in vae.parameters() if p.requires_grad], lr=args.lr, weight_decay=0.0)
     step, elapsed = 0, 0.0
     if CKPT.exists():
         st = torch.load(CKPT, weights_only=False)
@@ -142,8 +176,13 @@ def main() -> None:
             g["lr"] = C.lr_at(elapsed / budget, args.lr)
         mode = rng.choice(["full", "partial_half", "partial_T"], p=[0.5, 0.35, 0.15])
         surf, q, xyz, sdf = make_batch(data, rng, args.batch, mode, args.n_sup, pc, T)
-        mean, logvar = vae.encode_moments(surf, q)
-        z = mean + torch.exp(0.5 * logvar) * torch.randn_like(mean)
+        if args.decoder_only:
+            with torch.no_grad():
+                mean, logvar = vae.encode_moments(surf, q)
+            z = mean
+        else:
+            mean, logvar = vae.encode_moments(surf, q)
+            z = mean + torch.exp(0.5 * logvar) * torch.randn_like(mean)
         pred = vae.query_sdf(xyz, vae.decode(z))
         target = (sdf * C.SDF_SCALE).clamp(-1, 1)
         rec = (pred - target).abs().mean()

@@ -21,7 +21,7 @@ but not the device or paths. Files in the output folder (all written atomically)
 - `table.md`    rows = configurations; mean CD ↓ / F@τ ↑ over the objects, counts
 - `grid.png`    error-coloured renders, objects × configurations (tiles under `tiles/`)
 - `bench.json`  the manifest: settings, configurations, objects, row keys, the table (read by merge)
-- `meshes/<object>/<configuration>.ply`  the generated meshes (canonical cube)
+- `meshes/<object>/<configuration>.<param_hash>.ply`  the generated meshes (canonical cube)
 
 `merge_outputs` combines the output folders of `--shard i/N` runs into the same files (and the same
 `table.md`) as one unsharded run. No function here prints: progress goes through `on_event`.
@@ -546,7 +546,7 @@ def _run_row(pr: PlannedRow, spec: BenchSpec, models: _Models, emit: Event) -> d
     f = np.asarray(result.artifacts["extract"]["faces"], np.int64)
     row["vertices"], row["faces"] = int(len(v)), int(len(f))
     out = Path(spec.out)
-    mesh_rel = Path("meshes") / pr.object / f"{pr.config.name}.ply"
+    mesh_rel = Path("meshes") / pr.object / f"{pr.config.name}.{pr.param_hash}.ply"
     try:
         from rpg_cli.metrics.evaluate import evaluate_meshes, error_vertex_colors
 
@@ -560,7 +560,7 @@ def _run_row(pr: PlannedRow, spec: BenchSpec, models: _Models, emit: Event) -> d
         for m in METRICS:
             row[m] = float(getattr(res, m))
         v_n, _, colors = error_vertex_colors(res, v, vmax=spec.threshold)
-        tile_rel = Path("tiles") / pr.object / f"{pr.config.name}.png"
+        tile_rel = Path("tiles") / pr.object / f"{pr.config.name}.{pr.param_hash}.png"
         (out / tile_rel).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(out / tile_rel, _png(render_tile(v_n, f, colors, spec.tile_size)))
         row["tile"] = str(tile_rel)

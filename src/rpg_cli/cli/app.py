@@ -45,4 +45,12 @@ app.command("info")(cmd_info.info)
 
 def main() -> None:
     """Console-script entry point. Usage errors from click exit with 2 as well."""
-    app()
+    from rpg_cli.cli.common import install_sigint_handler
+
+    install_sigint_handler()
+    try:
+        app()
+    finally:  # the work is done: a SIGINT during interpreter shutdown must not turn exit 0 into death by signal
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
+import threading
 import traceback
 from typing import Any, Callable, NoReturn
 
@@ -29,8 +31,43 @@ def fail(message: str, code: int = EXIT_INPUT) -> NoReturn:
     raise typer.Exit(code)
 
 
+class RunInterrupted(KeyboardInterrupt):
+    """SIGINT while a command runs. A subclass on purpose: CPython flags a plain KeyboardInterrupt that
+    passes through a nested C-level Python call (pybind11 in torch) as unhandled and then ends the
+    process by SIGINT (exit -2, no message) even after `run_guarded` handled it."""
+
+
+_PHASE = {"now": "starting"}
+
+
+def on_sigint(signum: int, frame: Any) -> None:
+    """rpg's SIGINT handler: interrupt a running command; once its work is done, let it exit normally."""
+    if _PHASE["now"] == "done":
+        return
+    raise RunInterrupted()
+
+
+def install_sigint_handler() -> None:
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, on_sigint)
+
+
 def run_guarded(fn: Callable[[], Any], verbose: bool = False) -> Any:
     """Run a command body, mapping errors to rpg's exit codes (0 ok, 2 bad input, 1 internal, 130 SIGINT)."""
+    prev = None
+    if threading.current_thread() is threading.main_thread():
+        prev = signal.getsignal(signal.SIGINT)
+        signal.signal(signal.SIGINT, on_sigint)
+    _PHASE["now"] = "running"
+    try:
+        return _guarded(fn, verbose)
+    finally:
+        _PHASE["now"] = "done"
+        if prev is not None and prev is not on_sigint:  # in-process callers (tests) get theirs back
+            signal.signal(signal.SIGINT, prev)
+
+
+def _guarded(fn: Callable[[], Any], verbose: bool) -> Any:
     try:
         return fn()
     except typer.Exit:

@@ -20,8 +20,11 @@ def inputs(p) -> tuple[str, ...]:
 
 
 def params(p, ctx: StageContext) -> dict[str, Any]:
+    from rpg_cli.stages.model_configs import shape_config
+
     return {
         "octree_resolution": p.octree_resolution,
+        "band": shape_config(ctx).decode_band,
         "hierarchical": p.hierarchical,
         "bounds": 1.01,
         "level": 0.0,
@@ -47,7 +50,7 @@ def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[s
     fn = vae.sdf_fn(tokens)
     R = int(params["octree_resolution"])
     if params["hierarchical"]:
-        vol = decode_hierarchical(fn, R, bounds=params["bounds"], level=params["level"])
+        vol = decode_hierarchical(fn, R, bounds=params["bounds"], level=params["level"], band=params.get("band", 0.95))
     else:
         vol = decode_dense(fn, R, bounds=params["bounds"])
     v, f = extract_mesh(vol.grid, bounds=params["bounds"], level=params["level"])

@@ -41,7 +41,7 @@ def decode_mesh_points(ctx: StageContext, z: torch.Tensor, n: int = 20_000) -> n
     from rpg_cli.metrics.sampling import sample_surface
     from rpg_cli.stages.extract import latents_to_mesh
 
-    params = {"octree_resolution": 96, "hierarchical": False, "bounds": 1.01, "level": 0.0,
+    params = {"octree_resolution": 96, "hierarchical": False, "band": 0.95, "bounds": 1.01, "level": 0.0,
               "keep_floaters": False, "max_faces": None}
     v, f, _ = latents_to_mesh(ctx, z, params)
     pts, _ = sample_surface(v.numpy(), f.numpy(), n=n, seed=0)

@@ -27,6 +27,8 @@ class ShapeConfigSummary:
     image_size: int
     max_views: int
     multiview: bool
+    decode_band: float = 0.95
+    """|field| below which hierarchical decoding refines a cell (upstream 0.95, in the field's units)."""
 
 
 def shape_config(ctx: StageContext) -> ShapeConfigSummary:
@@ -36,6 +38,8 @@ def shape_config(ctx: StageContext) -> ShapeConfigSummary:
 @lru_cache(maxsize=8)
 def read_shape_config(folder: str) -> ShapeConfigSummary:
     path = Path(folder) / SHAPE_SUBFOLDER / "config.yaml"
+    if not Path(folder).is_dir():
+        raise WeightsError(f"{folder}: shape weights folder not found (expected {SHAPE_SUBFOLDER}/config.yaml inside, the Hunyuan3D-2.1 layout)")
     if not path.is_file():
         raise WeightsError(
             f"{path}: missing; a shape-model folder holds {SHAPE_SUBFOLDER}/config.yaml and "
@@ -59,6 +63,7 @@ def read_shape_config(folder: str) -> ShapeConfigSummary:
             image_size=image_size,
             max_views=int(rpg.get("max_views", 1)),
             multiview=bool(rpg.get("multiview", False)),
+            decode_band=float(rpg.get("decode_band", 0.95)),
         )
     except (KeyError, TypeError, ValueError) as e:
         raise WeightsError(f"{path}: not a Hunyuan3D-2.1 config (missing {e})") from None

@@ -286,6 +286,9 @@ def _run_cloud(ctx: StageContext, seg: Artifact | None, params: Mapping[str, Any
     pts = torch.as_tensor(np.asarray(pc.points, np.float32))
     if pts.shape[0] < 16:
         raise InputError(f"{p.cloud}: needs at least 16 points, has {pts.shape[0]}")
+    extent = float((pts.max(0).values - pts.min(0).values).max())
+    if extent < 1e-6:
+        raise InputError(f"{p.cloud}: all {pts.shape[0]} points are at the same position; the cloud has no extent")
     similarity = torch.eye(4, dtype=torch.float64)
     if params["normalize"]:
         from rpg_cli.geometry.icp import normalize_to_cube

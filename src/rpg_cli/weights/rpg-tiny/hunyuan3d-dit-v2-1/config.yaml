@@ -42,7 +42,7 @@ vae:
     qk_norm: true
     label_type: binary
     drop_path_rate: 0.0
-    scale_factor: 1.0195537648620974
+    scale_factor: 0.6468588595813458
     use_ln_post: true
 conditioner:
   target: hy3dshape.models.conditioner.SingleImageEncoder
@@ -92,11 +92,14 @@ rpg:
     test_split_never_trained: test
     category_rule: CATEGORIES[seed % len(CATEGORIES)]
     vae:
-      steps: 51
-      wall_s: 298.9
-      final_l1_ema: 0.38704
+      steps: 3718
+      decoder_only_finetune_steps: 0
+      wall_s: 1560.2
+      final_l1_ema: 0.18817
       shapes: 320
-      latent_std: 0.98082
+      latent_std: 1.54593
+      loss: L1 to clamp(10 sdf, -1, 1) + 1e-5 KL; half full clouds, half 1-4-view
+        partial clouds
     dit: null
     renders: 'tools/make_tiny_data.py views: random directions on a sphere, FOV 38-63
       deg, intrinsics re-aimed at the object''s 0.15-border square crop, 112 px'
