@@ -122,14 +122,14 @@ def resume_and_compare(models, reference, out: Path, wd: Path) -> None:
 KILLS_SHORT = [
     ("stage:reconstruct", 1),  # a model-heavy stage starts computing
     ("write:06_denoise.*", 6),  # half an artifact is in its temporary file
-    ("progress:denoise", 6),  # inside the denoising loop
     ("write:out.ply", 8),  # half the output mesh is written (beside the user's files)
 ]
 KILLS_LONG = KILLS_SHORT + [
+    ("progress:denoise", 6),  # inside the denoising loop
     ("stage:segment", 0),
     ("write:00_segment.*", 0),
     ("rename:01_reconstruct.*", 1),
-    ("saved:02_select", 2),
+    ("saved:select", 2),
     ("stage:encode", 3),
     ("progress:invert", 4),
     ("write:04_invert.*", 4),
@@ -137,7 +137,7 @@ KILLS_LONG = KILLS_SHORT + [
     ("rename:06_denoise.*", 6),
     ("stage:extract", 7),
     ("write:07_extract.*", 7),
-    ("saved:07_extract", 7),
+    ("saved:extract", 7),
     ("rename:out.ply", 8),
 ]
 
@@ -206,7 +206,7 @@ def _stop_point(point: str) -> str:
     return f"stop@{point}"
 
 
-@pytest.mark.parametrize("point", ["progress:denoise", "write:06_denoise.*"])
+@pytest.mark.parametrize("point", ["progress:denoise", "write:06_denoise.*"] if LONG else ["progress:denoise"])
 def test_sigint_is_clean_and_a_concurrent_run_refuses(random_models, reference, tmp_path, point):
     """The run stops itself (SIGSTOP) at `point`, holding the lock: a second run on the same work dir
     refuses (exit 2, one line); then SIGINT: exit 130, one clean line, no partial file anywhere."""

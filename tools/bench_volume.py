@@ -73,6 +73,24 @@ def vae_field(seed: int = 0):
     return lambda x: fn(x) - shift, f"ShapeVAE tiny (width {cfg['width']})"
 
 
+def trained_vae_field(category: str = "chair", seed: int = 200001):
+    """The shipped rpg-tiny VAE's field for a test-split corpus shape encoded from 1024 surface points."""
+    from rpg_cli.corpus import make_shape
+    from rpg_cli.geometry.fps import farthest_point_sample
+    from rpg_cli.models.hunyuan.loader import from_pretrained
+    from rpg_cli.stages.model_configs import read_shape_config
+
+    model = from_pretrained()
+    cfg = read_shape_config(str(model.folder.parent if model.folder.name.startswith("hunyuan3d") else model.folder))
+    shape = make_shape(category, seed)
+    pts, nrm = shape.sample_surface(cfg.pc_size, 0)
+    surf = torch.cat([torch.as_tensor(pts), torch.as_tensor(nrm), torch.zeros(len(pts), 1)], 1).float()[None]
+    idx = farthest_point_sample(surf[0, :, :3], cfg.num_latents)
+    with torch.no_grad():
+        tokens = model.vae.decode(model.vae.encode(surf, queries=surf[:, idx]))
+    return model.vae.sdf_fn(tokens), f"rpg-tiny VAE, {category} {seed}", cfg.decode_band
+
+
 def run(name: str, fn, r: int, batch: int, band):
     t0 = time.perf_counter()
     dense = decode_dense(fn, r, batch_size=batch)
@@ -92,6 +110,7 @@ def main() -> None:
     ap.add_argument("--vae-resolution", type=int, default=128)
     ap.add_argument("--batch-size", type=int, default=8000)
     ap.add_argument("--no-vae", action="store_true")
+    ap.add_argument("--trained", action="store_true", help="also the shipped rpg-tiny VAE on a test-split shape")
     args = ap.parse_args()
     cases = [
         ("sphere r=0.5", sphere((0.0, 0.0, 0.0), 0.5), args.resolution, None),
@@ -102,6 +121,9 @@ def main() -> None:
     if not args.no_vae:
         fn, label = vae_field()
         cases.append((label, fn, args.vae_resolution, 0.95))
+    if args.trained:
+        fn, label, band = trained_vae_field()
+        cases.append((label, fn, args.resolution, band))
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, batch {args.batch_size}")
     print(f"{'field':<28} {'R':>4} {'dense q':>10} {'hier q':>9} {'ratio':>6} {'dense s':>8} {'hier s':>7} "
           f"{'chamfer':>9} {'sign diff':>9}")

@@ -51,6 +51,7 @@ import train_dit as D
 import train_vggt as V
 
 OUT = C.RUNS / "eval" / "figures.json"
+"""Per-run files are figures_<tag>.json beside it; `--merge` combines them into figures.json."""
 
 
 def load_split(kind: str, split: str = "test") -> dict[str, np.ndarray]:
@@ -184,7 +185,15 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20, help="ODE steps for sampling / inversion")
     ap.add_argument("--guidance", type=float, default=3.0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--tag", default="all", help="writes runs/eval/figures_<tag>.json (run sections in parallel)")
+    ap.add_argument("--merge", action="store_true",
+                    help="merge every runs/eval/figures_*.json into figures.json and the shipped training.json")
     args = ap.parse_args()
+    if args.merge:
+        merge()
+        return
+    global OUT
+    OUT = OUT.parent / f"figures_{args.tag}.json"
     torch.set_num_threads(args.threads)
     secs = set(args.sections.split(","))
     geo, views = load_split("geo"), load_split("views")
@@ -278,15 +287,28 @@ def main() -> None:
     res.update({k: summarize(v) for k, v in acc.items()})
     res["wall_s"] = round(time.time() - t0, 1)
     C.write_json(OUT, res)
+    print(json.dumps(res, indent=1))
+
+
+def merge() -> None:
     import ship_tiny
 
-    shape_keys = [k for k in res if not k.startswith("vggt")]
-    ship_tiny._merge_training_json(ship_tiny.SHAPE_DIR / "hunyuan3d-dit-v2-1" / "training.json", "eval",
-                                   {k: res[k] for k in shape_keys})
-    if (ship_tiny.VGGT_DIR / "training.json").exists() or "vggt" in res:
+    merged: dict = {"runs": {}}
+    for p in sorted(OUT.parent.glob("figures_*.json")):
+        if "smoke" in p.name:
+            continue
+        d = json.loads(p.read_text())
+        tag = p.stem.removeprefix("figures_")
+        merged["runs"][tag] = {"setup": d.get("setup"), "wall_s": d.get("wall_s"),
+                               "sections": [k for k in d if k not in ("setup", "wall_s")]}
+        merged.update({k: v for k, v in d.items() if k not in ("setup", "wall_s")})
+    C.write_json(OUT.parent / "figures.json", merged)
+    shape_part = {k: v for k, v in merged.items() if not k.startswith("vggt")}
+    ship_tiny._merge_training_json(ship_tiny.SHAPE_DIR / "hunyuan3d-dit-v2-1" / "training.json", "eval", shape_part)
+    if "vggt" in merged:
         ship_tiny._merge_training_json(ship_tiny.VGGT_DIR / "training.json", "eval",
-                                       {k: res[k] for k in ("setup", "vggt", "wall_s") if k in res})
-    print(json.dumps(res, indent=1))
+                                       {"vggt": merged["vggt"], "runs": merged["runs"]})
+    print(json.dumps(merged, indent=1))
 
 
 if __name__ == "__main__":

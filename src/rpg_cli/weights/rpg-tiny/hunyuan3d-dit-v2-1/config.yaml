@@ -84,7 +84,7 @@ rpg:
   max_views: 4
   image_size: 112
   sdf_target: clamp(10 * sdf, -1, 1), positive inside
-  dit_trained: false
+  dit_trained: true
   training:
     corpus: rpg_cli.corpus
     train_split: train
@@ -92,14 +92,20 @@ rpg:
     test_split_never_trained: test
     category_rule: CATEGORIES[seed % len(CATEGORIES)]
     vae:
-      steps: 3718
-      decoder_only_finetune_steps: 0
-      wall_s: 1560.2
-      final_l1_ema: 0.18817
+      steps: 4217
+      decoder_only_finetune_steps: 499
+      wall_s: 1859.7
+      final_l1_ema: 0.19365
       shapes: 320
       latent_std: 1.54593
       loss: L1 to clamp(10 sdf, -1, 1) + 1e-5 KL; half full clouds, half 1-4-view
         partial clouds
-    dit: null
+    dit:
+      steps: 251
+      wall_s: 598.1
+      final_mse_ema: 0.75838
+      shapes: 240
+      views_per_sample: 1-4
+      cond_dropout: 0.1
     renders: 'tools/make_tiny_data.py views: random directions on a sphere, FOV 38-63
       deg, intrinsics re-aimed at the object''s 0.15-border square crop, 112 px'
