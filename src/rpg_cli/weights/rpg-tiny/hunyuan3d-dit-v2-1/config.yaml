@@ -92,18 +92,18 @@ rpg:
     test_split_never_trained: test
     category_rule: CATEGORIES[seed % len(CATEGORIES)]
     vae:
-      steps: 4217
-      decoder_only_finetune_steps: 499
-      wall_s: 1859.7
-      final_l1_ema: 0.19365
+      steps: 9007
+      decoder_only_finetune_steps: 5289
+      wall_s: 3360.5
+      final_l1_ema: 0.16003
       shapes: 320
       latent_std: 1.54593
       loss: L1 to clamp(10 sdf, -1, 1) + 1e-5 KL; half full clouds, half 1-4-view
         partial clouds
     dit:
-      steps: 251
-      wall_s: 598.1
-      final_mse_ema: 0.75838
+      steps: 1249
+      wall_s: 2101.1
+      final_mse_ema: 0.6174
       shapes: 240
       views_per_sample: 1-4
       cond_dropout: 0.1
