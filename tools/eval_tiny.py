@@ -179,6 +179,7 @@ def summarize(rows: list[dict]) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--shapes", type=int, default=50)
+    ap.add_argument("--start", type=int, default=0, help="first test shape (to split a section over processes)")
     ap.add_argument("--ablation-shapes", type=int, default=50)
     ap.add_argument("--sections", default="vae,vggt,dit,ablation,inversion")
     ap.add_argument("--res", type=int, default=64, help="marching-cubes grid resolution")
@@ -212,7 +213,8 @@ def main() -> None:
     def add(name: str, value: dict) -> None:
         acc.setdefault(name, []).append(value)
 
-    for i in range(n):
+    n = min(args.start + n, len(geo["seed"]))
+    for i in range(args.start, n):
         seed = int(geo["seed"][i])
         surf = geo["surf"][i].astype(np.float32)
         gt = surf[:, :3]
@@ -246,7 +248,7 @@ def main() -> None:
         if "dit" in secs:
             x = generate(shape, ctx, R_noise, args.steps, args.guidance)
             add("dit_random_4v", metric(mesh_points(vae, x / scale, args.res), gt_rel, 0.1))
-        if "ablation" in secs and i < args.ablation_shapes:
+        if "ablation" in secs and i < args.start + args.ablation_shapes:
             sources = {"gt": (vis_rows, vis_p, vis_c)}
             if vg is not None:
                 vrows = resample(rows_with_normals(vg["points"], vg["normals"]), pc, seed)
@@ -270,7 +272,7 @@ def main() -> None:
                 for name, xn in inits.items():
                     x = generate(shape, ctx, xn, args.steps, args.guidance)
                     add(f"ablation_{src}_{name}", metric(mesh_points(vae, x / scale, args.res), gt_rel, 0.1))
-        ctx = ctx_src["gt"] if "ablation" in secs and i < args.ablation_shapes else ctx
+        ctx = ctx_src["gt"] if "ablation" in secs and i < args.start + args.ablation_shapes else ctx
         if "inversion" in secs and i < 10:
             z, _ = encode(vae, full_rows, T)
             zs = z * scale
@@ -301,7 +303,15 @@ def merge() -> None:
         tag = p.stem.removeprefix("figures_")
         merged["runs"][tag] = {"setup": d.get("setup"), "wall_s": d.get("wall_s"),
                                "sections": [k for k in d if k not in ("setup", "wall_s")]}
-        merged.update({k: v for k, v in d.items() if k not in ("setup", "wall_s")})
+        for k, v in d.items():
+            if k in ("setup", "wall_s"):
+                continue
+            if k in merged and isinstance(v, dict) and "n" in v:  # the same section over other shapes
+                a, na, nb = merged[k], merged[k]["n"], v["n"]
+                merged[k] = {m: round((a[m] * na + v[m] * nb) / (na + nb), 5) for m in v if m != "n" and m in a}
+                merged[k]["n"] = na + nb
+            else:
+                merged[k] = v
     C.write_json(OUT.parent / "figures.json", merged)
     shape_part = {k: v for k, v in merged.items() if not k.startswith("vggt")}
     ship_tiny._merge_training_json(ship_tiny.SHAPE_DIR / "hunyuan3d-dit-v2-1" / "training.json", "eval", shape_part)

@@ -76,10 +76,18 @@ def ship_shape() -> None:
                 "steps": int(dit_meta["step"]), "wall_s": round(float(dit_meta["elapsed"]), 1),
                 "final_mse_ema": round(float(dit_meta["loss_ema"]), 5), "shapes": int(dit_meta["shapes"]),
                 "views_per_sample": "1-4", "cond_dropout": 0.1},
-            "renders": "tools/make_tiny_data.py views: random directions on a sphere, FOV 38-63 deg, "
-                       "intrinsics re-aimed at the object's 0.15-border square crop, 112 px",
+            "renders": "tools/make_tiny_data.py views: 6 per shape, directions uniform on the sphere, "
+                       "look-at the origin, focal chosen so the object spans 85 % of the 112 px image about "
+                       "the centre (principal point centred), z-buffer splatting of 80k surface samples, "
+                       "Lambert shading of the corpus part colours on white",
         },
     }
+    old_cfg = SHAPE_DIR / "hunyuan3d-dit-v2-1" / "config.yaml"
+    if old_cfg.exists():  # keep rpg keys others added (e.g. pipeline defaults); ours take precedence
+        import yaml
+
+        prev = (yaml.safe_load(old_cfg.read_text()) or {}).get("rpg") or {}
+        rpg = {**{k: v for k, v in prev.items() if k not in rpg}, **rpg}
     cfg = make_config(dit_params, vae_x["params"], dino, rpg=rpg, image_size=D.IMAGE_SIZE)
     cfg["image_processor"]["params"] = {"size": D.IMAGE_SIZE, "border_ratio": 0.15}
     save_pretrained({"model": dit, "vae": vae, "conditioner": cond}, SHAPE_DIR, config=cfg)
@@ -100,6 +108,10 @@ def ship_vggt() -> None:
                   "training": {**CORPUS, "steps": int(meta["step"]), "wall_s": round(float(meta["elapsed"]), 1),
                                "final_loss_ema": round(float(meta["loss_ema"]), 5), "shapes": int(meta["shapes"]),
                                "views_per_sample": "1-6"}}
+    old_cfg = VGGT_DIR / "config.json"
+    if old_cfg.exists():  # keep rpg keys others added; ours take precedence
+        prev = json.loads(old_cfg.read_text()).get("rpg") or {}
+        cfg["rpg"] = {**{k: v for k, v in prev.items() if k not in cfg["rpg"]}, **cfg["rpg"]}
     model = VGGT.from_config(cfg)
     model.load_state_dict(vx["state_dict"])
     save_pretrained(model, VGGT_DIR, config=cfg)

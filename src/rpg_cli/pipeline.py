@@ -86,8 +86,9 @@ class RunParams:
     """Inversion intervals (default: `steps`)."""
     order: int = 2
     """RF-Solver Taylor order, both directions (1 = Euler, 2 = midpoint, 3)."""
-    guidance: float = 5.0
-    """Classifier-free guidance scale of denoising (inversion always uses 1)."""
+    guidance: float | None = None
+    """Classifier-free guidance scale of denoising (inversion always uses 1). None: the checkpoint's
+    recommended scale (`rpg.guidance` in its config.yaml; 5.0, Hunyuan3D-2.1's default, otherwise)."""
     seed: int = 0
     """Seed of the random tokens R (padding and interpolation)."""
     octree_resolution: int = 256
@@ -150,7 +151,7 @@ class RunParams:
             raise InputError(f"--scale: must be > 0, got {self.scale}")
         if self.knn < 1:
             raise InputError(f"--knn: must be ≥ 1, got {self.knn}")
-        if self.guidance < 0:
+        if self.guidance is not None and self.guidance < 0:
             raise InputError(f"--guidance: must be ≥ 0, got {self.guidance}")
         if self.diffusion not in ("multi", "single"):
             raise InputError(f"--diffusion: must be multi or single, got {self.diffusion!r}")
@@ -241,7 +242,12 @@ def run_pipeline(
             raise InputError(f"--until: stage {until!r} does not run with these settings ({', '.join(names)})")
         names = names[: names.index(until) + 1]
     emit = on_event or (lambda *a: None)
-    ctx = ctx or StageContext(params=params, device=params.device)
+    if params.guidance is None:
+        params = replace(params, guidance=recommended_guidance(params))
+    if ctx is None:
+        ctx = StageContext(params=params, device=params.device)
+    else:
+        ctx.params = params
     check_view_limits(params, ctx, names)
     ctx.on_event = emit
     result = RunResult(workdir=Path(workdir))
@@ -303,6 +309,13 @@ def run_pipeline(
             )
         wd.record_chain(chain, {"run": _params_record(params)})
     return result
+
+
+def recommended_guidance(params: RunParams) -> float:
+    """The shape checkpoint's recommended CFG scale (5.0 for Hunyuan3D-2.1; rpg-tiny records its own)."""
+    from rpg_cli.stages.model_configs import shape_config
+
+    return shape_config(StageContext(params=params)).guidance
 
 
 def check_view_limits(params: RunParams, ctx: StageContext, names: list[str]) -> None:

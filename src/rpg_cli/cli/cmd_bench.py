@@ -30,7 +30,7 @@ def bench(
     steps: int = typer.Option(50, "--steps", help="Denoising intervals."),
     inversion_steps: Optional[int] = typer.Option(None, "--inversion-steps", help="Inversion intervals (default: --steps)."),
     order: int = typer.Option(2, "--order", help="RF-Solver Taylor order for both directions (1, 2, 3)."),
-    guidance: float = typer.Option(5.0, "--guidance", help="Classifier-free guidance scale (inversion uses 1)."),
+    guidance: Optional[float] = typer.Option(None, "--guidance", help="Classifier-free guidance scale of denoising (inversion uses 1). Default: the checkpoint's recommended scale, 5.0 for Hunyuan3D-2.1 (rpg-tiny records its own)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the random tokens."),
     octree_resolution: int = typer.Option(256, "--octree-resolution", help="Marching-cubes grid resolution."),
     knn: int = typer.Option(15, "--knn", help="Nearest points of S averaged into a query's confidence."),
@@ -87,7 +87,7 @@ def bench(
                 steps=steps,
                 inversion_steps=inversion_steps,
                 order=order,
-                guidance=guidance,
+                guidance=guidance if guidance is not None else _recommended(weights),
                 seed=seed,
                 octree_resolution=octree_resolution,
                 scale=scale,
@@ -181,3 +181,10 @@ def _report(res, quiet: bool, merged: int = 0) -> None:
 
 
 __all__ = ["bench"]
+
+
+def _recommended(weights) -> float:
+    """The shape checkpoint's recommended guidance (the pipeline's default when --guidance is not given)."""
+    from rpg_cli.pipeline import RunParams, recommended_guidance
+
+    return recommended_guidance(RunParams(weights=str(weights) if weights else None))

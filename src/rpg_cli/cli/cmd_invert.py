@@ -25,7 +25,7 @@ def invert(
     steps: int = typer.Option(50, "--steps", help="Denoising intervals (with --mesh)."),
     inversion_steps: Optional[int] = typer.Option(None, "--inversion-steps", help="Inversion intervals (default: --steps)."),
     order: int = typer.Option(2, "--order", help="RF-Solver order (1, 2, 3)."),
-    guidance: float = typer.Option(5.0, "--guidance", help="CFG scale of denoising."),
+    guidance: Optional[float] = typer.Option(None, "--guidance", help="Classifier-free guidance scale of denoising (inversion uses 1). Default: the checkpoint's recommended scale, 5.0 for Hunyuan3D-2.1 (rpg-tiny records its own)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the random tokens."),
     init: str = typer.Option("interp", "--init", help="interp | pad | inv | random."),
     mapping: str = typer.Option("linear", "--mapping", help="linear | sigmoid | exp."),

@@ -24,7 +24,7 @@ def reconstruct(
     steps: int = typer.Option(50, "--steps", help="Denoising intervals."),
     inversion_steps: Optional[int] = typer.Option(None, "--inversion-steps", help="Inversion intervals (default: --steps)."),
     order: int = typer.Option(2, "--order", help="RF-Solver Taylor order for both directions (1, 2, 3)."),
-    guidance: float = typer.Option(5.0, "--guidance", help="Classifier-free guidance scale (inversion uses 1)."),
+    guidance: Optional[float] = typer.Option(None, "--guidance", help="Classifier-free guidance scale of denoising (inversion uses 1). Default: the checkpoint's recommended scale, 5.0 for Hunyuan3D-2.1 (rpg-tiny records its own)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the random tokens."),
     octree_resolution: int = typer.Option(256, "--octree-resolution", help="Marching-cubes grid resolution (presets 196/256/384)."),
     init: str = typer.Option("interp", "--init", help="Noise initialisation: interp | pad | inv | random (the paper's ablation rows)."),

@@ -27,6 +27,8 @@ class ShapeConfigSummary:
     image_size: int
     max_views: int
     multiview: bool
+    guidance: float = 5.0
+    """Recommended classifier-free guidance scale (Hunyuan3D-2.1: 5.0)."""
     decode_band: float = 0.95
     """|field| below which hierarchical decoding refines a cell (upstream 0.95, in the field's units)."""
 
@@ -63,6 +65,7 @@ def read_shape_config(folder: str) -> ShapeConfigSummary:
             image_size=image_size,
             max_views=int(rpg.get("max_views", 1)),
             multiview=bool(rpg.get("multiview", False)),
+            guidance=float(rpg.get("guidance", 5.0)),
             decode_band=float(rpg.get("decode_band", 0.95)),
         )
     except (KeyError, TypeError, ValueError) as e:

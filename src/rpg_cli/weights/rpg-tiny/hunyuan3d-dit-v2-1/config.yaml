@@ -80,6 +80,8 @@ image_processor:
     size: 112
     border_ratio: 0.15
 rpg:
+  guidance: 1.0  # recommended CFG scale for rpg-tiny (tools/bench_guidance.py: w = 1 beats 2 and 5)
+  decode_band: 0.5  # field = clamp(10 sdf): refine cells with |sdf| < 0.05 (hierarchical decoding)
   multiview: true
   max_views: 4
   image_size: 112
