@@ -186,6 +186,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20, help="ODE steps for sampling / inversion")
     ap.add_argument("--guidance", type=float, default=3.0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--suffix", default="", help="appended to every section name (e.g. _w1 for another guidance)")
     ap.add_argument("--tag", default="all", help="writes runs/eval/figures_<tag>.json (run sections in parallel)")
     ap.add_argument("--merge", action="store_true",
                     help="merge every runs/eval/figures_*.json into figures.json and the shipped training.json")
@@ -211,7 +212,7 @@ def main() -> None:
     acc: dict[str, list] = {}
 
     def add(name: str, value: dict) -> None:
-        acc.setdefault(name, []).append(value)
+        acc.setdefault(name + args.suffix, []).append(value)
 
     n = min(args.start + n, len(geo["seed"]))
     for i in range(args.start, n):

@@ -109,5 +109,7 @@ rpg:
       shapes: 240
       views_per_sample: 1-4
       cond_dropout: 0.1
-    renders: 'tools/make_tiny_data.py views: random directions on a sphere, FOV 38-63
-      deg, intrinsics re-aimed at the object''s 0.15-border square crop, 112 px'
+    renders: 'tools/make_tiny_data.py views: 6 per shape, directions uniform on the
+      sphere, look-at the origin, focal chosen so the object spans 85 % of the 112
+      px image about the centre (principal point centred), z-buffer splatting of 80k
+      surface samples, Lambert shading of the corpus part colours on white'
