@@ -671,7 +671,7 @@ def table_markdown(table: Sequence[Mapping[str, Any]], configs: Sequence[Mapping
         "",
         f"views {settings['views']}; {settings['diffusion']}-view DiT; {points}{cams}; "
         f"{settings['steps']} steps (inversion {settings['inversion_steps']}), order {settings['order']}, "
-        f"guidance {settings['guidance']:g}, seed {settings['seed']}; octree {settings['octree_resolution']}; "
+        f"guidance {_fmt_guidance(settings['guidance'])}, seed {settings['seed']}; octree {settings['octree_resolution']}; "
         f"{settings['samples']} samples, scaled ICP from {settings['yaw_starts']} starts.",
         "",
         f"| configuration | CD ↓ | F@{tau} ↑ | objects | failed |",
@@ -841,3 +841,7 @@ __all__ = [
     "summarize",
     "table_markdown",
 ]
+
+
+def _fmt_guidance(w) -> str:
+    return "checkpoint default" if w is None else f"{w:g}"

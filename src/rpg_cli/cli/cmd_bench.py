@@ -183,8 +183,13 @@ def _report(res, quiet: bool, merged: int = 0) -> None:
 __all__ = ["bench"]
 
 
-def _recommended(weights) -> float:
-    """The shape checkpoint's recommended guidance (the pipeline's default when --guidance is not given)."""
+def _recommended(weights) -> float | None:
+    """The shape checkpoint's recommended guidance (the pipeline's default when --guidance is not given);
+    None when the folder cannot be read yet — each run then resolves it (and reports a bad folder)."""
+    from rpg_cli.errors import InputError
     from rpg_cli.pipeline import RunParams, recommended_guidance
 
-    return recommended_guidance(RunParams(weights=str(weights) if weights else None))
+    try:
+        return recommended_guidance(RunParams(weights=str(weights) if weights else None))
+    except InputError:
+        return None
