@@ -52,6 +52,20 @@ def _no_network(monkeypatch):
     monkeypatch.setattr(socket, "create_connection", lambda *a, **k: (_ for _ in ()).throw(AssertionError("network")))
 
 
+def asymmetric_mesh():
+    """A box with a tower and a ball on one side: no rotational symmetry about any axis (alignment tests)."""
+    import numpy as np
+    import trimesh
+
+    a = trimesh.creation.box((1.0, 0.6, 0.4))
+    b = trimesh.creation.box((0.3, 0.8, 0.3))
+    b.apply_translation((0.35, 0.5, 0.0))
+    c = trimesh.creation.icosphere(2, 0.25)
+    c.apply_translation((-0.4, 0.1, 0.35))
+    m = trimesh.util.concatenate([a, b, c])
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
 def build_random_models(root: Path, multiview: bool = True, seed: int = 0) -> tuple[Path, Path]:
     """Small random-weight models in the official layouts: `<root>/shape/hunyuan3d-dit-v2-1/` and
     `<root>/recon/` (config.json + model.safetensors). Same classes and loaders as the real ones."""

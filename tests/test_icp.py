@@ -19,17 +19,10 @@ from rpg_cli.geometry.icp import (
 )
 from rpg_cli.metrics.sampling import sample_surface
 
+from conftest import asymmetric_mesh
 
 
-def asymmetric_mesh():
-    """A box with a tower and a ball on one side (same shape as in test_metrics.py)."""
-    a = trimesh.creation.box((1.0, 0.6, 0.4))
-    b = trimesh.creation.box((0.3, 0.8, 0.3))
-    b.apply_translation((0.35, 0.5, 0.0))
-    c = trimesh.creation.icosphere(2, 0.25)
-    c.apply_translation((-0.4, 0.1, 0.35))
-    m = trimesh.util.concatenate([a, b, c])
-    return np.asarray(m.vertices), np.asarray(m.faces)
+
 
 
 def _similarity(scale: float, R: np.ndarray, t) -> np.ndarray:

@@ -23,21 +23,14 @@ from rpg_cli.metrics import (
 )
 from rpg_cli.metrics.evaluate import JSON_KEYS
 
+from conftest import asymmetric_mesh
+
 
 def _sphere(r: float):
     m = trimesh.creation.icosphere(subdivisions=5, radius=r)
     return np.asarray(m.vertices), np.asarray(m.faces)
 
 
-def asymmetric_mesh():
-    """A box with a tower and a ball on one side: no rotational symmetry about any axis."""
-    a = trimesh.creation.box((1.0, 0.6, 0.4))
-    b = trimesh.creation.box((0.3, 0.8, 0.3))
-    b.apply_translation((0.35, 0.5, 0.0))
-    c = trimesh.creation.icosphere(2, 0.25)
-    c.apply_translation((-0.4, 0.1, 0.35))
-    m = trimesh.util.concatenate([a, b, c])
-    return np.asarray(m.vertices), np.asarray(m.faces)
 
 
 # --- sampling -----------------------------------------------------------------------------------
