@@ -187,6 +187,7 @@ def test_bad_image_is_refused_naming_it(models, tmp_path, case):
     out.parent.mkdir()
     assert_refused(run_cli(recon_args(models, d, out)), name, out=out)
     assert not list(out.parent.glob("*.rpg/*.npz")), "an artifact was written for bad input"
+    assert not list(out.parent.iterdir()), "a refused run left its work directory (or anything) behind"
 
 
 def test_empty_folder(models, tmp_path):

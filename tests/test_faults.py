@@ -237,6 +237,28 @@ def test_sigint_is_clean_and_a_concurrent_run_refuses(random_models, reference, 
     resume_and_compare(random_models, reference, out, wd)
 
 
+def test_sigterm_stops_cleanly_with_143(random_models, reference, tmp_path):
+    """SIGTERM (a scheduler's stop) while the run is inside denoise: exit 143, one clean line, no
+    partial file, the lock released; the rerun resumes to the reference bytes."""
+    wd = seeded_workdir(reference, tmp_path / "w.rpg", 6)
+    out = tmp_path / "out.ply"
+    proc = spawn(random_models, out, wd, _stop_point("progress:denoise"))
+    try:
+        _wait_stopped(proc)
+        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(signal.SIGCONT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err and "terminated" in err
+    assert len([ln for ln in err.splitlines() if ln.strip()]) == 1, err
+    assert not out.exists() and not _lock_held(wd / ".lock")
+    no_temporaries(wd, tmp_path)
+    resume_and_compare(random_models, reference, out, wd)
+
+
 def test_sigint_at_a_random_moment_is_130_or_complete(random_models, reference, tmp_path):
     """A real SIGINT from outside while torch computes: either a clean stop (130, one line, nothing
     partial) or, when it lands after the work is done, a normal exit with the right mesh; never death

@@ -14,6 +14,7 @@ Resumable (runs/dit/ckpt.pt); exports runs/dit/export.pt periodically and at the
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -134,6 +135,8 @@ def export(dit, cond, vae_export: dict, meta: dict) -> None:
     C.save_ckpt(EXPORT, dit_params=dit_params(vae_export["params"]), dino_config=DINO_CONFIG,
                 dit=dit.state_dict(), conditioner=cond.state_dict(), meta=meta, image_size=IMAGE_SIZE)
     C.log(LOG, f"exported step {meta['step']}")
+    if os.environ.get("RPG_NO_SHIP"):  # keep the shipped weights fixed while training; ship later
+        return
     try:
         import ship_tiny
 

@@ -14,6 +14,7 @@ Resumable (runs/vggt/ckpt.pt); exports runs/vggt/export.pt periodically and at t
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -112,6 +113,8 @@ def losses(out: dict, b: dict) -> dict[str, torch.Tensor]:
 def export(model: VGGT, meta: dict) -> None:
     C.save_ckpt(EXPORT, config=CONFIG, state_dict=model.state_dict(), meta=meta)
     C.log(LOG, f"exported step {meta['step']}")
+    if os.environ.get("RPG_NO_SHIP"):  # keep the shipped weights fixed while training; ship later
+        return
     try:
         import ship_tiny
 

@@ -228,11 +228,13 @@ class WorkDir:
         self.path = Path(path)
         self.warn: Warn = warn or (lambda msg: None)
         self._lock_fd: int | None = None
+        self._created = False
 
     # -- lifecycle -------------------------------------------------------------------------------
     def create(self) -> "WorkDir":
         if self.path.exists() and not self.path.is_dir():
             raise InputError(f"{self.path}: work directory path exists and is not a directory")
+        self._created = not self.path.exists()
         try:
             self.path.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -274,6 +276,20 @@ class WorkDir:
 
     def __exit__(self, *exc: Any) -> None:
         self.unlock()
+        self._remove_if_unused()
+
+    def _remove_if_unused(self) -> None:
+        """A work directory this run created and left without any artifact (e.g. the first stage refused
+        a bad image) is removed again, so a failed run leaves nothing behind."""
+        if not self._created:
+            return
+        try:
+            entries = {p.name for p in self.path.iterdir()}
+            if entries <= {".lock"}:
+                (self.path / ".lock").unlink(missing_ok=True)
+                self.path.rmdir()
+        except OSError:  # someone else started using it meanwhile: leave it
+            pass
 
     # -- artifacts -------------------------------------------------------------------------------
     def artifact_path(self, index: int, stage: str, key: str) -> Path:

@@ -19,6 +19,7 @@ EXIT_OK = 0
 EXIT_INTERNAL = 1
 EXIT_INPUT = 2
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143  # 128 + SIGTERM, as a shell reports a process ended by it
 
 
 def _one_line(msg: str) -> str:
@@ -37,6 +38,10 @@ class RunInterrupted(KeyboardInterrupt):
     process by SIGINT (exit -2, no message) even after `run_guarded` handled it."""
 
 
+class RunTerminated(RunInterrupted):
+    """SIGTERM while a command runs (a job scheduler's stop): the same clean stop as SIGINT, exit 143."""
+
+
 _PHASE = {"now": "starting"}
 
 
@@ -47,17 +52,28 @@ def on_sigint(signum: int, frame: Any) -> None:
     raise RunInterrupted()
 
 
+def on_sigterm(signum: int, frame: Any) -> None:
+    """rpg's SIGTERM handler: stop like SIGINT (temporaries cleaned, lock released), exit 143."""
+    if _PHASE["now"] == "done":
+        return
+    raise RunTerminated()
+
+
 def install_sigint_handler() -> None:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, on_sigint)
+        signal.signal(signal.SIGTERM, on_sigterm)
 
 
 def run_guarded(fn: Callable[[], Any], verbose: bool = False) -> Any:
-    """Run a command body, mapping errors to rpg's exit codes (0 ok, 2 bad input, 1 internal, 130 SIGINT)."""
-    prev = None
+    """Run a command body, mapping errors to rpg's exit codes (0 ok, 2 bad input, 1 internal,
+    130 SIGINT, 143 SIGTERM)."""
+    prev = prev_term = None
     if threading.current_thread() is threading.main_thread():
         prev = signal.getsignal(signal.SIGINT)
+        prev_term = signal.getsignal(signal.SIGTERM)
         signal.signal(signal.SIGINT, on_sigint)
+        signal.signal(signal.SIGTERM, on_sigterm)
     _PHASE["now"] = "running"
     try:
         return _guarded(fn, verbose)
@@ -65,6 +81,8 @@ def run_guarded(fn: Callable[[], Any], verbose: bool = False) -> Any:
         _PHASE["now"] = "done"
         if prev is not None and prev is not on_sigint:  # in-process callers (tests) get theirs back
             signal.signal(signal.SIGINT, prev)
+        if prev_term is not None and prev_term is not on_sigterm:
+            signal.signal(signal.SIGTERM, prev_term)
 
 
 def _guarded(fn: Callable[[], Any], verbose: bool) -> Any:
@@ -74,9 +92,10 @@ def _guarded(fn: Callable[[], Any], verbose: bool) -> Any:
         raise
     except InputError as e:
         fail(str(e), EXIT_INPUT)
-    except KeyboardInterrupt:
-        CONSOLE.print("[bold yellow]interrupted:[/] stopped cleanly; rerun the same command to resume", soft_wrap=True)
-        raise typer.Exit(EXIT_INTERRUPTED)
+    except KeyboardInterrupt as e:
+        what = "terminated" if isinstance(e, RunTerminated) else "interrupted"
+        CONSOLE.print(f"[bold yellow]{what}:[/] stopped cleanly; rerun the same command to resume", soft_wrap=True)
+        raise typer.Exit(EXIT_TERMINATED if isinstance(e, RunTerminated) else EXIT_INTERRUPTED)
     except MemoryError:
         fail("out of memory; try a lower --octree-resolution or fewer views", EXIT_INTERNAL)
     except Exception as e:  # noqa: BLE001 - the last line of defence: never a bare traceback
