@@ -206,10 +206,16 @@ def _stop_point(point: str) -> str:
     return f"stop@{point}"
 
 
+STOP_SIGNALS = {"SIGINT": (signal.SIGINT, 130, "interrupted"), "SIGTERM": (signal.SIGTERM, 143, "terminated")}
+
+
+@pytest.mark.parametrize("sig", sorted(STOP_SIGNALS))
 @pytest.mark.parametrize("point", ["progress:denoise", "write:06_denoise.*"] if LONG else ["progress:denoise"])
-def test_sigint_is_clean_and_a_concurrent_run_refuses(random_models, reference, tmp_path, point):
+def test_stop_signal_is_clean_and_a_concurrent_run_refuses(random_models, reference, tmp_path, point, sig):
     """The run stops itself (SIGSTOP) at `point`, holding the lock: a second run on the same work dir
-    refuses (exit 2, one line); then SIGINT: exit 130, one clean line, no partial file anywhere."""
+    refuses (exit 2, one line); then SIGINT (exit 130) or SIGTERM (a scheduler's stop, exit 143): one
+    clean line, no partial file anywhere, the lock released, and the rerun resumes."""
+    signum, code, word = STOP_SIGNALS[sig]
     wd = seeded_workdir(reference, tmp_path / "w.rpg", 6)
     out = tmp_path / "out.ply"
     before = sorted(p.name for p in wd.iterdir())
@@ -221,41 +227,19 @@ def test_sigint_is_clean_and_a_concurrent_run_refuses(random_models, reference, 
         assert second.exit_code == 2
         assert "another rpg run" in one_line_error(second)
         assert not (tmp_path / "second.ply").exists()
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signum)
         proc.send_signal(signal.SIGCONT)
         _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 130, err
-    assert "Traceback" not in err and "interrupted" in err
-    assert len([ln for ln in err.splitlines() if ln.strip()]) == 1, err
-    assert not out.exists()
-    no_temporaries(wd, tmp_path)
-    after = sorted(p.name for p in wd.iterdir() if p.name != ".lock")
-    assert after == [n for n in before if n != ".lock"], "the interrupted run left files behind"
-    resume_and_compare(random_models, reference, out, wd)
-
-
-def test_sigterm_stops_cleanly_with_143(random_models, reference, tmp_path):
-    """SIGTERM (a scheduler's stop) while the run is inside denoise: exit 143, one clean line, no
-    partial file, the lock released; the rerun resumes to the reference bytes."""
-    wd = seeded_workdir(reference, tmp_path / "w.rpg", 6)
-    out = tmp_path / "out.ply"
-    proc = spawn(random_models, out, wd, _stop_point("progress:denoise"))
-    try:
-        _wait_stopped(proc)
-        proc.send_signal(signal.SIGTERM)
-        proc.send_signal(signal.SIGCONT)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 143, err
-    assert "Traceback" not in err and "terminated" in err
+    assert proc.returncode == code, err
+    assert "Traceback" not in err and word in err
     assert len([ln for ln in err.splitlines() if ln.strip()]) == 1, err
     assert not out.exists() and not _lock_held(wd / ".lock")
     no_temporaries(wd, tmp_path)
+    after = sorted(p.name for p in wd.iterdir() if p.name != ".lock")
+    assert after == [n for n in before if n != ".lock"], "the interrupted run left files behind"
     resume_and_compare(random_models, reference, out, wd)
 
 
