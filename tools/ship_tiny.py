@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import torch
 
@@ -96,18 +97,18 @@ def ship_shape() -> None:
     _merge_training_json(SHAPE_DIR / "hunyuan3d-dit-v2-1" / "training.json", "training", rpg["training"])
 
 
-def ship_vggt() -> None:
+def ship_vggt(export: Path | None = None) -> None:
     from rpg_cli.models.vggt.vggt import VGGT, from_pretrained, save_pretrained
 
     import train_vggt as V
 
-    vx = torch.load(C.RUNS / "vggt" / "export.pt", weights_only=False)
+    vx = torch.load(export or C.RUNS / "vggt" / "export.pt", weights_only=False)
     cfg = json.loads(json.dumps(vx["config"]))
     meta = vx["meta"]
     cfg["rpg"] = {"kind": "ca-vggt", "max_views": 8, "image_size": V.IMAGE_SIZE, "preprocess_mode": "object",
                   "training": {**CORPUS, "steps": int(meta["step"]), "wall_s": round(float(meta["elapsed"]), 1),
                                "final_loss_ema": round(float(meta["loss_ema"]), 5), "shapes": int(meta["shapes"]),
-                               "views_per_sample": "1-6"}}
+                               "views_per_sample": "1-6", **meta.get("stages", {})}}
     old_cfg = VGGT_DIR / "config.json"
     if old_cfg.exists():  # keep rpg keys others added; ours take precedence
         prev = json.loads(old_cfg.read_text()).get("rpg") or {}
@@ -124,5 +125,6 @@ if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "all"
     if what in ("shape", "all"):
         ship_shape()
-    if what in ("vggt", "all") and (C.RUNS / "vggt" / "export.pt").exists():
-        ship_vggt()
+    vggt_export = Path(sys.argv[2]) if len(sys.argv) > 2 else C.RUNS / "vggt" / "export.pt"
+    if what in ("vggt", "all") and vggt_export.exists():
+        ship_vggt(vggt_export)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -52,8 +53,11 @@ CONFIG: dict = {
 }
 
 
+DATA = C.DATA
+
+
 def load_views(split: str = "train") -> dict[str, np.ndarray]:
-    files = sorted(p for p in (C.DATA / split).glob("views_*.npz") if ".tmp" not in p.name)
+    files = sorted(p for p in (DATA / split).glob("views_*.npz") if ".tmp" not in p.name)
     if not files:
         return {}
     parts = [dict(np.load(p)) for p in files]
@@ -110,7 +114,12 @@ def losses(out: dict, b: dict) -> dict[str, torch.Tensor]:
                 depth_l1=(d_err * valid).sum() / n, point_l2=(p_err * valid).sum() / n)
 
 
+META_EXTRA: dict = {}
+"""Facts about the run that the shipped training metadata records (set when fine-tuning)."""
+
+
 def export(model: VGGT, meta: dict) -> None:
+    meta = {**meta, **META_EXTRA}
     C.save_ckpt(EXPORT, config=CONFIG, state_dict=model.state_dict(), meta=meta)
     C.log(LOG, f"exported step {meta['step']}")
     if os.environ.get("RPG_NO_SHIP"):  # keep the shipped weights fixed while training; ship later
@@ -118,7 +127,7 @@ def export(model: VGGT, meta: dict) -> None:
     try:
         import ship_tiny
 
-        ship_tiny.ship_vggt()
+        ship_tiny.ship_vggt(EXPORT)
     except Exception as e:
         C.log(LOG, f"ship failed: {type(e).__name__}: {e}")
 
@@ -131,7 +140,14 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--export-every", type=float, default=300.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--data", type=Path, default=C.DATA, help="views_*.npz under DATA/train (tools/make_vggt_data.py)")
+    ap.add_argument("--run-dir", type=Path, default=C.RUNS / "vggt", help="ckpt.pt / export.pt live here")
+    ap.add_argument("--init-from", type=Path, default=None,
+                    help="fine-tune: start from this checkpoint's weights (fresh schedule) when RUN_DIR has none")
     args = ap.parse_args()
+    global DATA, LOG, CKPT, EXPORT
+    DATA, CKPT, EXPORT = args.data, args.run_dir / "ckpt.pt", args.run_dir / "export.pt"
+    LOG = C.RUNS / "logs" / f"train_{args.run_dir.name}.log"
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     model = VGGT.from_config(CONFIG)
@@ -144,6 +160,16 @@ def main() -> None:
         opt.load_state_dict(st["opt"])
         step, elapsed = st["step"], st["elapsed"]
         C.log(LOG, f"resumed at step {step}")
+    elif args.init_from is not None:
+        init = torch.load(args.init_from, weights_only=False)
+        model.load_state_dict(init["model"])
+        C.log(LOG, f"fine-tuning from {args.init_from}")
+    if args.init_from is not None:
+        init = torch.load(args.init_from, weights_only=False)
+        META_EXTRA["stages"] = {"pretrain_steps": int(init["step"]), "pretrain_wall_s": round(float(init["elapsed"]), 1),
+                                "pretrain_renders": "tools/make_tiny_data.py splatting renderer, train protocol",
+                                "finetune_renders": "tools/make_vggt_data.py: package renderer, bench protocol, "
+                                                    "segment-stage object crop (as the pipeline)"}
     views = load_views()
     while not views:
         time.sleep(15)
