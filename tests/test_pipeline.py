@@ -108,3 +108,35 @@ def test_status_reports_a_run(base, tmp_path):
     doc = json.loads(res.stdout)
     assert [s["stage"] for s in doc["stages"]] == ["segment", "reconstruct", "select"]
     assert {s["state"] for s in doc["stages"]} == {"done"}
+
+
+def test_points_source_follows_the_recon_checkpoint(base, random_models, tmp_path):
+    """`points_from` left unset takes the reconstruction config's `rpg.points_from` (depth when absent):
+    the point-head default gives the same artifact as asking for it, and other points than depth."""
+    import json
+    import shutil
+
+    _, recon = random_models
+    ph = tmp_path / "recon_point_head"
+    shutil.copytree(recon, ph)
+    cfg = json.loads((ph / "config.json").read_text())
+    cfg["rpg"]["points_from"] = "point_head"
+    (ph / "config.json").write_text(json.dumps(cfg))
+    wd = tmp_path / "w"
+    by_default = run_pipeline(replace(base, recon_weights=str(ph)), wd, until="reconstruct")
+    assert by_default.params.points_from == "point_head"
+    asked = run_pipeline(replace(base, recon_weights=str(ph), points_from="point_head"), wd, until="reconstruct")
+    assert computed(asked) == []
+    depth = run_pipeline(replace(base, recon_weights=str(ph), points_from="depth"), wd, until="reconstruct")
+    assert computed(depth) == ["reconstruct"]
+    a, b = by_default.artifacts["reconstruct"], depth.artifacts["reconstruct"]
+    assert not np.allclose(np.asarray(a["points"])[:100], np.asarray(b["points"])[:100])
+    assert run_pipeline(base, tmp_path / "w2", until="reconstruct").params.points_from == "depth"
+    cfg["rpg"]["points_from"] = "voxels"
+    (ph / "config.json").write_text(json.dumps(cfg))
+    from rpg_cli.errors import RpgError
+    from rpg_cli.stages.model_configs import read_recon_config
+
+    read_recon_config.cache_clear()
+    with pytest.raises(RpgError, match="points_from"):
+        run_pipeline(replace(base, recon_weights=str(ph)), tmp_path / "w3", until="reconstruct")

@@ -119,7 +119,7 @@ class RunParams:
     """none | anchor-icp (VGGT + ICP baseline: align the cloud to a generated anchor)."""
     conf_drop_percentile: float = 20.0
     """Drop the lowest-confidence percentile of reconstructed points."""
-    points_from: str = "depth"
+    points_from: str | None = None  # None: the reconstruction checkpoint's recommendation
     """depth (depth + cameras) | point_head."""
     keep_floaters: bool = False
     """Keep small disconnected mesh fragments."""
@@ -159,7 +159,7 @@ class RunParams:
             raise InputError(f"--align: must be none or anchor-icp, got {self.align!r}")
         if self.recon_kind not in (None, "ca-vggt", "vggt"):
             raise InputError(f"--recon-kind: must be ca-vggt or vggt, got {self.recon_kind!r}")
-        if self.points_from not in ("depth", "point_head"):
+        if self.points_from not in (None, "depth", "point_head"):
             raise InputError(f"--points-from: must be depth or point_head, got {self.points_from!r}")
         if not 0 <= self.conf_drop_percentile < 100:
             raise InputError(f"--conf-drop: must be in [0, 100), got {self.conf_drop_percentile}")
@@ -197,6 +197,8 @@ class RunResult:
     workdir: Path
     records: list[StageRecord] = field(default_factory=list)
     artifacts: dict[str, Artifact] = field(default_factory=dict)
+    params: "RunParams | None" = None
+    """the parameters as run: checkpoint recommendations (guidance, points_from) filled in"""
 
     @property
     def total_seconds(self) -> float:
@@ -244,13 +246,15 @@ def run_pipeline(
     emit = on_event or (lambda *a: None)
     if params.guidance is None:
         params = replace(params, guidance=recommended_guidance(params))
+    if params.points_from is None:
+        params = replace(params, points_from=recommended_points_from(params))
     if ctx is None:
         ctx = StageContext(params=params, device=params.device)
     else:
         ctx.params = params
     check_view_limits(params, ctx, names)
     ctx.on_event = emit
-    result = RunResult(workdir=Path(workdir))
+    result = RunResult(workdir=Path(workdir), params=params)
     wd = WorkDir(workdir, warn=warn)
     with wd:
         remove_stale_temporaries(wd.path)
@@ -316,6 +320,17 @@ def recommended_guidance(params: RunParams) -> float:
     from rpg_cli.stages.model_configs import shape_config
 
     return shape_config(StageContext(params=params)).guidance
+
+
+def recommended_points_from(params: RunParams) -> str:
+    """Where the reconstruct stage takes its points: the recon checkpoint's `rpg.points_from`
+    (`depth` = depth × predicted cameras, as VGGT-1B recommends; rpg-tiny may record `point_head`).
+    Runs with no reconstruction network (a given cloud, GT points) use `depth`, which they ignore."""
+    from rpg_cli.stages.model_configs import recon_config
+
+    if params.cloud is not None or params.gt_points is not None or not params.images:
+        return "depth"
+    return recon_config(StageContext(params=params)).points_from
 
 
 def check_view_limits(params: RunParams, ctx: StageContext, names: list[str]) -> None:

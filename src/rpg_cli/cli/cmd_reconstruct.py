@@ -38,7 +38,7 @@ def reconstruct(
     recon_weights: Optional[Path] = typer.Option(None, "--recon-weights", help="VGGT-layout folder (config.json + model.safetensors); default: shipped rpg-tiny CA-VGGT."),
     recon_kind: Optional[str] = typer.Option(None, "--recon-kind", help="ca-vggt | vggt (default: from the checkpoint config)."),
     align: str = typer.Option("none", "--align", help="none | anchor-icp (VGGT + ICP: align the cloud to a generated anchor)."),
-    points_from: str = typer.Option("depth", "--points-from", help="depth (depth + predicted cameras, more accurate) | point_head."),
+    points_from: Optional[str] = typer.Option(None, "--points-from", help="depth (depth × predicted cameras) | point_head (the point map). Default: the reconstruction checkpoint's recommendation (depth for VGGT-1B; rpg-tiny records its own)."),
     conf_drop: float = typer.Option(20.0, "--conf-drop", help="Drop this lowest-confidence percentile of the reconstructed points."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
     fmt: Optional[str] = typer.Option(None, "--format", help="glb | obj | ply | stl (default: from the output suffix)."),

@@ -126,6 +126,7 @@ def execute(
 
     with _Progress(quiet) as prog:
         result = run_pipeline(params, workdir, force=force, until=until, stages=stages, on_event=prog, warn=warn)
+    params = result.params or params  # as run, with the checkpoints' recommendations filled in
     outputs: dict[str, str] = {}
     arts = result.artifacts
     if output is not None and "extract" in arts:

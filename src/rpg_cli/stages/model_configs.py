@@ -89,6 +89,7 @@ class ReconConfigSummary:
     image_size: int
     max_views: int
     preprocess_mode: str
+    points_from: str = "depth"
 
 
 def recon_config(ctx: StageContext) -> ReconConfigSummary:
@@ -119,4 +120,12 @@ def read_recon_config(folder: str, kind_override: str | None = None) -> ReconCon
         image_size=int(rpg.get("image_size") or cfg.get("img_size") or 518),
         max_views=int(rpg.get("max_views") or 64),
         preprocess_mode=str(rpg.get("preprocess_mode") or "crop"),
+        points_from=_points_from(rpg.get("points_from"), path),
     )
+
+
+def _points_from(value: Any, path: Path) -> str:
+    v = "depth" if value is None else str(value)
+    if v not in ("depth", "point_head"):
+        raise WeightsError(f"{path}: rpg.points_from must be depth or point_head, got {value!r}")
+    return v
