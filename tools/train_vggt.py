@@ -6,7 +6,8 @@ Relative canonical space (method.md §4): objects are Y-up in the canonical cube
 first view, so that view's azimuth lies in [-45, 45] deg.
 Targets per valid (foreground) pixel: depth = camera z, point = the unprojected depth in that frame.
 Losses (VGGT's aleatoric form, alpha = 0.2): conf * |err| - alpha * log(conf) for depth and points,
-+ 5 x L1 on the pose encoding (all 4 refinement iterations, later ones weighted more).
++ 5 x L1 on the pose encoding with the rotation as a matrix (`camera_loss`; all 4 refinement
+iterations, later ones weighted more).
 Images: the white-composited renders in [0, 1] (as the "crop" preprocessing leaves a square 112 px image).
 Resumable (runs/vggt/ckpt.pt); exports runs/vggt/export.pt periodically and at the end, then ships.
 """
@@ -23,7 +24,7 @@ import torch
 
 import tiny_common as C
 from rpg_cli.geometry.cameras import camera_centers, canonical_yaw_k, rot_y_quarter, transform_cameras
-from rpg_cli.models.vggt.pose_enc import extri_intri_to_pose_encoding
+from rpg_cli.models.vggt.pose_enc import extri_intri_to_pose_encoding, quat_to_mat
 from rpg_cli.models.vggt.vggt import VGGT
 
 LOG = C.RUNS / "logs" / "train_vggt.log"
@@ -98,6 +99,18 @@ def batch(views: dict, idx: np.ndarray, n_views: int, rng: np.random.Generator) 
     return {k: torch.stack([it[k] for it in items]) for k in items[0]}
 
 
+def camera_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """L1 on the pose encoding with the rotation compared as matrices, not quaternions: q and -q are
+    one rotation, and cameras all around an object put many targets where the quaternion branch
+    flips sign, which an L1 on quaternions cannot learn (the first CA-VGGT-tiny's camera head did not:
+    median rotation error about 94 deg even on its training views). Mean over 3 + 9 + 2 entries."""
+    r_pred = quat_to_mat(torch.nn.functional.normalize(pred[..., 3:7], dim=-1, eps=1e-6))
+    r_gt = quat_to_mat(target[..., 3:7])
+    parts = [(pred[..., :3] - target[..., :3]).abs(), (r_pred - r_gt).abs().flatten(-2),
+             (pred[..., 7:] - target[..., 7:]).abs()]
+    return torch.cat(parts, -1).mean()
+
+
 def losses(out: dict, b: dict) -> dict[str, torch.Tensor]:
     valid = b["valid"]
     n = valid.sum().clamp(min=1)
@@ -109,7 +122,7 @@ def losses(out: dict, b: dict) -> dict[str, torch.Tensor]:
     l_point = ((p_conf * p_err - ALPHA * torch.log(p_conf)) * valid).sum() / n
     its = out["pose_enc_list"]
     w = [0.6 ** (len(its) - 1 - i) for i in range(len(its))]
-    l_cam = sum(wi * (p - b["pose"]).abs().mean() for wi, p in zip(w, its)) / sum(w)
+    l_cam = sum(wi * camera_loss(p, b["pose"]) for wi, p in zip(w, its)) / sum(w)
     return dict(depth=l_depth, point=l_point, camera=l_cam, total=l_depth + l_point + 5.0 * l_cam,
                 depth_l1=(d_err * valid).sum() / n, point_l2=(p_err * valid).sum() / n)
 
@@ -166,10 +179,9 @@ def main() -> None:
         C.log(LOG, f"fine-tuning from {args.init_from}")
     if args.init_from is not None:
         init = torch.load(args.init_from, weights_only=False)
-        META_EXTRA["stages"] = {"pretrain_steps": int(init["step"]), "pretrain_wall_s": round(float(init["elapsed"]), 1),
-                                "pretrain_renders": "tools/make_tiny_data.py splatting renderer, train protocol",
-                                "finetune_renders": "tools/make_vggt_data.py: package renderer, bench protocol, "
-                                                    "segment-stage object crop (as the pipeline)"}
+        META_EXTRA["stages"] = {"init_from": f"{args.init_from.parent.name}/{args.init_from.name}",
+                                "init_steps": int(init["step"]), "init_wall_s": round(float(init["elapsed"]), 1),
+                                "data": str(args.data.name), "camera_loss": "rotation as matrix (camera_loss)"}
     views = load_views()
     while not views:
         time.sleep(15)

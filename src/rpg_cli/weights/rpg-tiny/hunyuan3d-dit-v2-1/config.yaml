@@ -103,9 +103,9 @@ rpg:
       loss: L1 to clamp(10 sdf, -1, 1) + 1e-5 KL; half full clouds, half 1-4-view
         partial clouds
     dit:
-      steps: 1249
-      wall_s: 2101.1
-      final_mse_ema: 0.6174
+      steps: 6691
+      wall_s: 8701.0
+      final_mse_ema: 0.56031
       shapes: 240
       views_per_sample: 1-4
       cond_dropout: 0.1
