@@ -1,6 +1,8 @@
 """Write examples/: test-split procedural objects rendered with the bench protocol (24 views, 256²).
 
 Usage: python tools/make_examples.py [--out examples] [--size 256] [--resolution 96]
+       python tools/make_examples.py --val 12 --out runs/valset   (the val-split tuning/benchmark set:
+       seeds 100001, 100006, ... (step 5), category = CATEGORIES[seed % len(CATEGORIES)])
 Reproducible: the objects, cameras (seed 0) and renders are deterministic. Each object becomes
 examples/<category>_<seed>/render_cond/ (000–023.png, transforms.json, mesh.ply = the GT mesh).
 """
@@ -11,7 +13,7 @@ import argparse
 import time
 from pathlib import Path
 
-from rpg_cli.corpus import make_shape, split_of
+from rpg_cli.corpus import CATEGORIES, make_shape, split_of
 from rpg_cli.render import write_render_cond
 
 OBJECTS = [("chair", 200_001), ("vase", 200_002), ("car", 200_003), ("lamp", 200_004)]
@@ -22,10 +24,15 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "examples")
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--resolution", type=int, default=96, help="marching-cubes resolution of the GT mesh")
+    ap.add_argument("--val", type=int, default=0, help="write this many val-split objects instead of the examples")
     a = ap.parse_args()
     total = 0
-    for category, seed in OBJECTS:
-        assert split_of(seed) == "test", (category, seed)
+    objects = OBJECTS
+    if a.val:
+        seeds = [100_001 + 5 * j for j in range(a.val)]
+        objects = [(CATEGORIES[s % len(CATEGORIES)], s) for s in seeds]
+    for category, seed in objects:
+        assert split_of(seed) == ("val" if a.val else "test"), (category, seed)
         t0 = time.perf_counter()
         shape = make_shape(category, seed)
         v, f = shape.mesh(a.resolution)
