@@ -97,7 +97,7 @@ def test_vggt_config_and_outputs(vggt_model):
     assert out["world_points"].shape == (1, 2, size, size, 3)
     for k in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
         assert torch.isfinite(out[k]).all(), k
-    assert (out["depth_conf"] > 1).all()
+    assert (out["depth_conf"] >= 1).all()  # 1 + exp(x): exactly 1.0 in float32 where x is very negative
 
 
 def test_vae_reconstructs_a_test_split_shape(shape_model):
