@@ -173,12 +173,11 @@ def main() -> None:
         opt.load_state_dict(st["opt"])
         step, elapsed = st["step"], st["elapsed"]
         C.log(LOG, f"resumed at step {step}")
-    elif args.init_from is not None:
-        init = torch.load(args.init_from, weights_only=False)
-        model.load_state_dict(init["model"])
-        C.log(LOG, f"fine-tuning from {args.init_from}")
     if args.init_from is not None:
         init = torch.load(args.init_from, weights_only=False)
+        if not CKPT.exists():  # a fresh fine-tune; a resumed one already holds its own weights
+            model.load_state_dict(init["model"])
+            C.log(LOG, f"fine-tuning from {args.init_from}")
         META_EXTRA["stages"] = {"init_from": f"{args.init_from.parent.name}/{args.init_from.name}",
                                 "init_steps": int(init["step"]), "init_wall_s": round(float(init["elapsed"]), 1),
                                 "data": str(args.data.name), "camera_loss": "rotation as matrix (camera_loss)"}
