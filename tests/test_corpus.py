@@ -99,7 +99,7 @@ def test_structure_varies_across_seeds(category):
 
 
 def _parts(category, seed):
-    from rpg_cli.corpus.shapes import make_parts
+    from rpg_cli.corpus import make_parts
 
     return make_parts(category, seed)
 

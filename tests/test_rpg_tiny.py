@@ -103,9 +103,7 @@ def test_vggt_config_and_outputs(vggt_model):
 def test_vae_reconstructs_a_test_split_shape(shape_model):
     vae = shape_model.vae
     seed = split_seeds("test")[3]
-    from rpg_cli.corpus import CATEGORIES
-
-    shape = make_shape(CATEGORIES[seed % len(CATEGORIES)], seed)
+    shape = make_shape("sofa", seed)  # a legacy category rpg-tiny v1 was trained on
     v, f = shape.mesh(64)
     pts, nrm = sample_mesh_surface(v, f, vae.config.pc_size, seed=0)
     rows = torch.cat([pts, nrm, torch.zeros(pts.shape[0], 1)], 1)[None]

@@ -2,7 +2,7 @@
 
 Usage: python tools/make_examples.py [--out examples] [--size 256] [--resolution 96]
        python tools/make_examples.py --val 12 --out runs/valset   (the val-split tuning/benchmark set:
-       seeds 100001, 100006, ... (step 5), category = CATEGORIES[seed % len(CATEGORIES)])
+       seeds 100001, 100006, ... (step 5), category = LEGACY_CATEGORIES[seed % 14], rpg-tiny v1's rule)
 Reproducible: the objects, cameras (seed 0) and renders are deterministic. Each object becomes
 examples/<category>_<seed>/render_cond/ (000–023.png, transforms.json, mesh.ply = the GT mesh).
 """
@@ -13,7 +13,7 @@ import argparse
 import time
 from pathlib import Path
 
-from rpg_cli.corpus import CATEGORIES, make_shape, split_of
+from rpg_cli.corpus import LEGACY_CATEGORIES, make_shape, split_of
 from rpg_cli.render import write_render_cond
 
 OBJECTS = [("chair", 200_001), ("vase", 200_002), ("car", 200_003), ("lamp", 200_004)]
@@ -30,7 +30,7 @@ def main() -> None:
     objects = OBJECTS
     if a.val:
         seeds = [100_001 + 5 * j for j in range(a.val)]
-        objects = [(CATEGORIES[s % len(CATEGORIES)], s) for s in seeds]
+        objects = [(LEGACY_CATEGORIES[s % len(LEGACY_CATEGORIES)], s) for s in seeds]
     for category, seed in objects:
         assert split_of(seed) == ("val" if a.val else "test"), (category, seed)
         t0 = time.perf_counter()

@@ -2,14 +2,14 @@
 
 Two stages, each writing `.npz` shards of `--shard-size` shapes under `--out/<split>/`:
 
-`geo`   per shape (category = CATEGORIES[seed % len], seed from the split's seed range):
+`geo`   per shape (category = LEGACY_CATEGORIES[seed % 14]: rpg-tiny v1's frozen rule; v2 uses make_world_data.py):
         surf     [S, 6]  float16  area-uniform surface samples: xyz + outward unit normal (canonical cube)
         near     [S, 3]  float16  surf[j] + sigma_j * N(0, I) (sigma 0.01 for the first half, 0.05 after,
                                   offsets clipped to +-0.25)
         near_sdf [S]     float16  exact corpus SDF there (positive inside)
         vol      [U, 3]  float16  uniform in [-1.05, 1.05]^3
         vol_sdf  [U]     float16
-        stacked over the shard: arrays [n, ...], plus `seed [n]`, `category [n]` (index into CATEGORIES).
+        stacked over the shard: arrays [n, ...], plus `seed [n]`, `category [n]` (index into LEGACY_CATEGORIES).
 `views` per shape: `--views` renders with the `train` camera protocol of `rpg_cli.render` when that module
         is available, else with the small z-buffer splatting renderer below (same camera protocol as
         method.md §6: sphere radius 7.5 in a [-1, 1] normalisation, i.e. 3.75 in the canonical cube here
@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rpg_cli.corpus import CATEGORIES, make_shape, sample_mesh_surface, split_seeds
+from rpg_cli.corpus import LEGACY_CATEGORIES as CATEGORIES, make_shape, sample_mesh_surface, split_seeds
 
 SURF_N = 16384
 VOL_N = 8192

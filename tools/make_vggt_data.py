@@ -1,7 +1,7 @@
 """CA-VGGT-tiny training views exactly as the pipeline feeds them: package renderer, `bench` protocol,
 the segment stage's "object" preprocessing.
 
-Per train-split shape (category = CATEGORIES[seed % len]): the GT mesh (marching cubes at
+Per train-split shape (family given, or rpg-tiny v1's rule `v1_category(seed)` = LEGACY_CATEGORIES[seed % 14]): the GT mesh (marching cubes at
 `--resolution`) is normalised into the dataset frame as `rpg render` does, rendered from `--views`
 `bench` cameras (seeded by the shape's seed) at `--size`², composited on white from the alpha and cut
 by `rpg_cli.stages.segment.recon_preprocess(..., mode="object")` to the 112² image CA-VGGT sees. The
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rpg_cli.corpus import CATEGORIES, make_shape, split_of
+from rpg_cli.corpus import LEGACY_CATEGORIES, make_shape, split_of
 from rpg_cli.geometry.cameras import DATASET_TO_CANONICAL, transform_cameras
 from rpg_cli.render.dataset import normalise_world, yup_to_world
 from rpg_cli.render.protocols import bench_cameras
@@ -37,8 +37,15 @@ from rpg_cli.stages.segment_algo import composite_on_white
 RECON = 112
 
 
-def shape_views(seed: int, views: int, size: int, resolution: int) -> dict[str, np.ndarray]:
-    shape = make_shape(CATEGORIES[seed % len(CATEGORIES)], seed)
+def v1_category(seed: int) -> str:
+    """The family rpg-tiny v1's data used for a seed (frozen: the 14 legacy categories in turn)."""
+    return LEGACY_CATEGORIES[seed % len(LEGACY_CATEGORIES)]
+
+
+def shape_views(seed: int, views: int, size: int, resolution: int, family: str | None = None,
+                appearance: bool = False) -> dict[str, np.ndarray]:
+    family = family or v1_category(seed)
+    shape = make_shape(family, seed)
     v, f = shape.mesh(resolution)
     colors = shape.vertex_colors(v)
     world, _, _ = normalise_world(yup_to_world(torch.as_tensor(v, dtype=torch.float32)))
@@ -59,7 +66,7 @@ def shape_views(seed: int, views: int, size: int, resolution: int) -> dict[str, 
     w2c = transform_cameras(cams.w2c, DATASET_TO_CANONICAL)
     return dict(rgba=np.stack(rgba), depth=(depth * 2.0).numpy().astype(np.float16),  # canonical units
                 K=K.numpy().astype(np.float32), w2c=w2c.numpy().astype(np.float32),
-                seed=np.int64(seed), category=np.int64(seed % len(CATEGORIES)))
+                seed=np.int64(seed), family=np.str_(family))
 
 
 def main() -> None:

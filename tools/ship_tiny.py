@@ -20,11 +20,13 @@ from pathlib import Path
 import torch
 
 import tiny_common as C
+from rpg_cli.corpus import LEGACY_CATEGORIES
 
 SHAPE_DIR = C.WEIGHTS
 VGGT_DIR = C.WEIGHTS / "ca-vggt"
 CORPUS = {"corpus": "rpg_cli.corpus", "train_split": "train", "val_split": "val",
-          "test_split_never_trained": "test", "category_rule": "CATEGORIES[seed % len(CATEGORIES)]"}
+          "test_split_never_trained": "test", "category_rule": "LEGACY_CATEGORIES[seed % len(LEGACY_CATEGORIES)]",
+          "categories": list(LEGACY_CATEGORIES)}
 
 
 def _merge_training_json(path, key: str, value: dict) -> None:

@@ -1,4 +1,7 @@
-"""Procedural CSG SDF shape corpus: `CATEGORIES`, `make_shape(category, seed)`, seed-range splits.
+"""Procedural CSG SDF shape world: `CATEGORIES` (every family), `make_shape(family, seed)`, splits.
+
+`LEGACY_CATEGORIES` are the 14 categories rpg-tiny v1 was trained on; the other families live in
+`families_*.py` (listed by `registry.py`). Callers always name the family explicitly.
 
 Splits are disjoint seed ranges (the test split is never trained on):
 train 0–99_999, val 100_000–100_999, test 200_000–200_999.
@@ -6,7 +9,8 @@ train 0–99_999, val 100_000–100_999, test 200_000–200_999.
 
 from __future__ import annotations
 
-from rpg_cli.corpus.shapes import BUILDERS, HALF_EXTENT, Shape, build_shape, make_parts, sample_mesh_surface
+from rpg_cli.corpus.registry import BUILDERS, FAMILY_GROUP, LEGACY_CATEGORIES, make_parts, make_parts_and_hints
+from rpg_cli.corpus.shapes import HALF_EXTENT, Shape, build_shape, sample_mesh_surface
 from rpg_cli.errors import InputError
 
 CATEGORIES: tuple[str, ...] = tuple(BUILDERS)
@@ -36,7 +40,8 @@ def make_shape(category: str, seed: int) -> Shape:
     """The procedural object (category, seed), normalised into the canonical cube (Y-up, longest side ±0.9999)."""
     if category not in BUILDERS:
         raise InputError(f"category: unknown {category!r}; expected one of {', '.join(CATEGORIES)}")
-    return build_shape(category, int(seed), make_parts(category, int(seed)))
+    parts, glass = make_parts_and_hints(category, int(seed))
+    return build_shape(category, int(seed), parts, glass_parts=glass)
 
 
-__all__ = ["CATEGORIES", "HALF_EXTENT", "SPLITS", "Shape", "make_shape", "sample_mesh_surface", "split_of", "split_seeds"]
+__all__ = ["CATEGORIES", "FAMILY_GROUP", "LEGACY_CATEGORIES", "HALF_EXTENT", "make_parts", "SPLITS", "Shape", "make_shape", "sample_mesh_surface", "split_of", "split_seeds"]

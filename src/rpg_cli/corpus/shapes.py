@@ -117,6 +117,8 @@ class Shape:
     parts: list[Part]
     center: Tensor = field(default_factory=lambda: torch.zeros(3))
     scale: float = 1.0
+    glass_parts: tuple[int, ...] = ()
+    """Indices of parts meant to look like glass (a transparent shell); used only by `--appearance`."""
 
     @property
     def part_colors(self) -> Tensor:
@@ -184,10 +186,11 @@ def sample_mesh_surface(vertices: Tensor, faces: Tensor, n: int, seed: int = 0) 
     return pts, nrm
 
 
-def build_shape(category: str, seed: int, parts: list[Part], bounds_resolution: int = 64) -> Shape:
+def build_shape(category: str, seed: int, parts: list[Part], bounds_resolution: int = 64,
+                glass_parts: tuple[int, ...] = ()) -> Shape:
     """Normalise `parts` into the canonical cube: the marching-cubes bounding box of the raw solid at
     `bounds_resolution` is centred and its longest side scaled to 2·HALF_EXTENT."""
-    shape = Shape(category, seed, parts)
+    shape = Shape(category, seed, parts, glass_parts=tuple(glass_parts))
     lo = torch.stack([s.lo for s, _ in parts]).min(0).values
     hi = torch.stack([s.hi for s, _ in parts]).max(0).values
     pad = (hi - lo).max() * 0.02
@@ -211,6 +214,7 @@ class _P:
     def __init__(self, rng: random.Random) -> None:
         self.rng = rng
         self.colors = rng.sample(PALETTE, 4)
+        self.glass: list[int] = []  # builders append the indices of glass-like parts (appearance only)
 
     def u(self, a: float, b: float) -> float:
         return self.rng.uniform(a, b)
@@ -532,14 +536,11 @@ def sofa(P: _P) -> list[Part]:
     return parts
 
 
+#: The 14 original categories (rpg-tiny v1 was trained on these; their shapes never change).
 BUILDERS: dict[str, Callable[[_P], list[Part]]] = {
     "chair": chair, "stool": stool, "table": table, "bench": bench, "shelf": shelf, "mug": mug,
     "bowl": bowl, "vase": vase, "bottle": bottle, "lamp": lamp, "rocket": rocket, "car": car,
     "airplane": airplane, "sofa": sofa,
 }
 
-
-def make_parts(category: str, seed: int) -> list[Part]:
-    """The raw coloured parts of (category, seed), deterministic."""
-    rng = random.Random(f"rpg-corpus:{category}:{int(seed)}")
-    return BUILDERS[category](_P(rng))
+LEGACY_CATEGORIES: tuple[str, ...] = tuple(BUILDERS)

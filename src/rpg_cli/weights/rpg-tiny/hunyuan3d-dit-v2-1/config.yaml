@@ -92,7 +92,8 @@ rpg:
     train_split: train
     val_split: val
     test_split_never_trained: test
-    category_rule: CATEGORIES[seed % len(CATEGORIES)]
+    category_rule: LEGACY_CATEGORIES[seed % len(LEGACY_CATEGORIES)]
+    categories: [chair, stool, table, bench, shelf, mug, bowl, vase, bottle, lamp, rocket, car, airplane, sofa]
     vae:
       steps: 9007
       decoder_only_finetune_steps: 5289
