@@ -1,0 +1,9 @@
+"""Shape families: organic (see `registry.py`). Each builder takes a `_P` and returns coloured parts."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from rpg_cli.corpus.shapes import Part, _P
+
+FAMILIES: dict[str, Callable[[_P], list[Part]]] = {}
