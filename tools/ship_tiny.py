@@ -41,8 +41,6 @@ def ship_shape() -> None:
     from rpg_cli.models.hunyuan.loader import from_pretrained, make_config, save_pretrained
     from rpg_cli.models.hunyuan.vae import ShapeVAE
 
-    import train_dit as D
-
     vae_x = torch.load(C.RUNS / "vae" / "export.pt", weights_only=False)
     vae = ShapeVAE(**vae_x["params"])
     vae.load_state_dict(vae_x["state_dict"])
@@ -56,7 +54,7 @@ def ship_shape() -> None:
         dit_meta, dit_params, dino = dx["meta"], dx["dit_params"], dx["dino_config"]
     else:
         torch.manual_seed(0)
-        dit_params, dino = D.dit_params(vae_x["params"]), D.DINO_CONFIG
+        dit_params, dino = C.dit_params(vae_x["params"]), C.DINO_CONFIG
         dit = ShapeDiT(**dit_params)
         cond = MultiViewConditioner(dino, multiview=True)
         dit_meta = None
@@ -64,7 +62,7 @@ def ship_shape() -> None:
     rpg = {
         "multiview": True,
         "max_views": 4,
-        "image_size": D.IMAGE_SIZE,
+        "image_size": C.DIT_IMAGE_SIZE,
         "sdf_target": f"clamp({C.SDF_SCALE:g} * sdf, -1, 1), positive inside",
         "dit_trained": dit_meta is not None,
         "training": {
@@ -91,8 +89,8 @@ def ship_shape() -> None:
 
         prev = (yaml.safe_load(old_cfg.read_text()) or {}).get("rpg") or {}
         rpg = {**{k: v for k, v in prev.items() if k not in rpg}, **rpg}
-    cfg = make_config(dit_params, vae_x["params"], dino, rpg=rpg, image_size=D.IMAGE_SIZE)
-    cfg["image_processor"]["params"] = {"size": D.IMAGE_SIZE, "border_ratio": 0.15}
+    cfg = make_config(dit_params, vae_x["params"], dino, rpg=rpg, image_size=C.DIT_IMAGE_SIZE)
+    cfg["image_processor"]["params"] = {"size": C.DIT_IMAGE_SIZE, "border_ratio": 0.15}
     save_pretrained({"model": dit, "vae": vae, "conditioner": cond}, SHAPE_DIR, config=cfg)
     m = from_pretrained(SHAPE_DIR)
     assert m.multiview and m.vae is not None
@@ -102,12 +100,10 @@ def ship_shape() -> None:
 def ship_vggt(export: Path | None = None) -> None:
     from rpg_cli.models.vggt.vggt import VGGT, from_pretrained, save_pretrained
 
-    import train_vggt as V
-
     vx = torch.load(export or C.RUNS / "vggt" / "export.pt", weights_only=False)
     cfg = json.loads(json.dumps(vx["config"]))
     meta = vx["meta"]
-    cfg["rpg"] = {"kind": "ca-vggt", "max_views": 8, "image_size": V.IMAGE_SIZE, "preprocess_mode": "object",
+    cfg["rpg"] = {"kind": "ca-vggt", "max_views": 8, "image_size": C.VGGT_IMAGE_SIZE, "preprocess_mode": "object",
                   "training": {**CORPUS, "steps": int(meta["step"]), "wall_s": round(float(meta["elapsed"]), 1),
                                "final_loss_ema": round(float(meta["loss_ema"]), 5), "shapes": int(meta["shapes"]),
                                "views_per_sample": "1-6", **meta.get("stages", {})}}

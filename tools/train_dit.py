@@ -32,21 +32,9 @@ CKPT = C.RUNS / "dit" / "ckpt.pt"
 EXPORT = C.RUNS / "dit" / "export.pt"
 CACHE = C.RUNS / "dit" / "cache.pt"
 
-IMAGE_SIZE = 112
-DINO_CONFIG: dict = dict(
-    hidden_size=64, num_hidden_layers=3, num_attention_heads=4, mlp_ratio=4, patch_size=14, image_size=IMAGE_SIZE,
-    num_channels=3, hidden_act="gelu", layer_norm_eps=1e-6, layerscale_value=1.0, use_swiglu_ffn=False,
-    qkv_bias=True, hidden_dropout_prob=0.0, attention_probs_dropout_prob=0.0, drop_path_rate=0.0,
-    initializer_range=0.02, model_type="dinov2",
-)
-
-
-def dit_params(vae_params: dict) -> dict:
-    return dict(input_size=vae_params["num_latents"], in_channels=vae_params["embed_dim"], hidden_size=128,
-                context_dim=DINO_CONFIG["hidden_size"], depth=5, num_heads=4, mlp_ratio=4.0, norm_type="layer",
-                qk_norm_type="rms", qk_norm=True, text_len=4 * (1 + (IMAGE_SIZE // 14) ** 2), qkv_bias=False,
-                with_decoupled_ca=False, use_pos_emb=False, use_attention_pooling=False,
-                guidance_cond_proj_dim=None, num_moe_layers=0, num_experts=2, moe_top_k=1)
+IMAGE_SIZE = C.DIT_IMAGE_SIZE
+DINO_CONFIG = C.DINO_CONFIG
+dit_params = C.dit_params
 
 
 def load_views(split: str = "train") -> dict[str, np.ndarray]:

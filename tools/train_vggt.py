@@ -30,7 +30,7 @@ from rpg_cli.models.vggt.vggt import VGGT
 LOG = C.RUNS / "logs" / "train_vggt.log"
 CKPT = C.RUNS / "vggt" / "ckpt.pt"
 EXPORT = C.RUNS / "vggt" / "export.pt"
-IMAGE_SIZE = 112
+IMAGE_SIZE = C.VGGT_IMAGE_SIZE
 ALPHA = 0.2
 
 CONFIG: dict = {
