@@ -1,0 +1,200 @@
+"""Resumable training for the rpg-tiny v2 trainers (tools/, not part of the installed CLI).
+
+A run lives in one folder (`checkpoints/<model>/` in the repository, outside the package):
+    ckpt.pt       everything to continue: model (fp32 master weights), optimiser with its moments in
+                  bfloat16 (so the file stays small: < 50 MB for the v2 sizes), step, the schedule's total,
+                  the data cursor (epoch, position), the numpy and torch RNG states, the run's arguments
+                  and its loss history. Written atomically (temp + rename).
+    curve.json    the loss history (train EMA and validation per evaluation), and
+    curve.png     the same drawn, so a person can judge the run at a glance.
+The best weights by validation loss are exported separately by each trainer (`best.pt` under runs/, and
+shipped from there), so a run that gets worse never replaces better weights.
+
+Schedule: linear warm-up then cosine decay over `total` steps, by step (not by wall time), so a run
+stopped and resumed in another session follows the same curve. The data cursor walks a seeded
+permutation of the training items, epoch by epoch.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+CHECKPOINTS = ROOT / "checkpoints"
+
+
+def lr_at_step(step: int, total: int, base: float, warmup: int = 500, floor: float = 0.05) -> float:
+    """Linear warm-up over `warmup` steps, then cosine from `base` to `floor * base` at `total`."""
+    if step < warmup:
+        return base * max(step + 1, 1) / warmup
+    p = min((step - warmup) / max(total - warmup, 1), 1.0)
+    return base * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+@dataclass
+class Cursor:
+    """Position in a seeded per-epoch permutation of `n` items."""
+
+    n: int
+    seed: int
+    epoch: int = 0
+    pos: int = 0
+
+    def _perm(self) -> np.ndarray:
+        return np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
+
+    def take(self, k: int) -> np.ndarray:
+        out = []
+        perm = self._perm()
+        while len(out) < k:
+            if self.pos >= self.n:
+                self.epoch, self.pos = self.epoch + 1, 0
+                perm = self._perm()
+            out.append(int(perm[self.pos]))
+            self.pos += 1
+        return np.asarray(out)
+
+    def state(self) -> dict[str, int]:
+        return {"n": self.n, "seed": self.seed, "epoch": self.epoch, "pos": self.pos}
+
+
+def _half_moments(opt_state: dict) -> dict:
+    """AdamW state with its moment tensors in bfloat16 (the step counters stay as they are)."""
+    out = {"param_groups": opt_state["param_groups"], "state": {}}
+    for k, st in opt_state["state"].items():
+        out["state"][k] = {n: (v.to(torch.bfloat16) if torch.is_tensor(v) and v.dim() > 0 else v)
+                           for n, v in st.items()}
+    return out
+
+
+def _full_moments(opt_state: dict) -> dict:
+    out = {"param_groups": opt_state["param_groups"], "state": {}}
+    for k, st in opt_state["state"].items():
+        out["state"][k] = {n: (v.float() if torch.is_tensor(v) and v.dim() > 0 else v) for n, v in st.items()}
+    return out
+
+
+def atomic_save(obj: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+@dataclass
+class RunState:
+    """What a checkpoint holds besides the model and optimiser."""
+
+    step: int = 0
+    total: int = 0
+    elapsed: float = 0.0
+    cursor: dict = field(default_factory=dict)
+    history: list = field(default_factory=list)  # {"step", "wall_s", "train", "val"?, ...}
+    best_val: float = float("inf")
+    best_step: int = -1
+    args: dict = field(default_factory=dict)
+
+
+def save_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, state: RunState,
+                    np_rng: np.random.Generator) -> None:
+    atomic_save({"model": model.state_dict(), "opt": _half_moments(opt.state_dict()), "run": state.__dict__,
+                 "np_rng": np_rng.bit_generator.state, "torch_rng": torch.get_rng_state()}, path)
+
+
+def load_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer,
+                    np_rng: np.random.Generator) -> RunState:
+    ck = torch.load(path, weights_only=False, map_location="cpu")
+    model.load_state_dict(ck["model"])
+    opt.load_state_dict(_full_moments(ck["opt"]))
+    np_rng.bit_generator.state = ck["np_rng"]
+    torch.set_rng_state(ck["torch_rng"])
+    return RunState(**ck["run"])
+
+
+class StopFlag:
+    """Set by SIGTERM/SIGINT so the loop saves a checkpoint and exits cleanly."""
+
+    def __init__(self) -> None:
+        self.stop = False
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._set)
+
+    def _set(self, *_: Any) -> None:
+        self.stop = True
+
+
+def draw_curve(history: list[dict], path: Path, title: str, keys: tuple[str, ...] = ("train", "val"),
+               size: tuple[int, int] = (720, 400)) -> None:
+    """A log-scale loss curve (loss against step) with PIL: one polyline per key present in `history`."""
+    from PIL import Image, ImageDraw
+
+    W, H = size
+    L, R, T, B = 70, 20, 30, 45
+    img = Image.new("RGB", size, "white")
+    d = ImageDraw.Draw(img)
+    series = {k: [(h["step"], h[k]) for h in history if h.get(k) is not None and h[k] > 0] for k in keys}
+    pts = [p for s in series.values() for p in s]
+    d.text((L, 8), title, fill="black")
+    if len(pts) < 2:
+        img.save(path)
+        return
+    x0, x1 = min(p[0] for p in pts), max(p[0] for p in pts)
+    y0, y1 = math.log10(min(p[1] for p in pts)), math.log10(max(p[1] for p in pts))
+    if y1 - y0 < 1e-6:
+        y0, y1 = y0 - 0.5, y1 + 0.5
+    x1 = max(x1, x0 + 1)
+
+    def xy(step: float, v: float) -> tuple[float, float]:
+        return (L + (step - x0) / (x1 - x0) * (W - L - R), T + (y1 - math.log10(v)) / (y1 - y0) * (H - T - B))
+
+    d.rectangle([L, T, W - R, H - B], outline="black")
+    for k in range(5):
+        yv = y0 + (y1 - y0) * k / 4
+        _, py = xy(x0, 10 ** yv)
+        d.line([L - 4, py, L, py], fill="black")
+        d.text((4, py - 6), f"{10 ** yv:.3g}", fill="black")
+        sx = x0 + (x1 - x0) * k / 4
+        px, _ = xy(sx, 10 ** y0)
+        d.line([px, H - B, px, H - B + 4], fill="black")
+        d.text((px - 15, H - B + 8), f"{int(sx)}", fill="black")
+    d.text(((W - L) // 2 + L - 10, H - 18), "step", fill="black")
+    colours = {"train": (40, 90, 200), "val": (220, 80, 30)}
+    for i, (k, s) in enumerate(series.items()):
+        if len(s) >= 2:
+            d.line([xy(*p) for p in s], fill=colours.get(k, (60, 160, 60)), width=2)
+        d.text((W - R - 120, T + 8 + 14 * i), f"-- {k}", fill=colours.get(k, (60, 160, 60)))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path)
+
+
+class Timer:
+    def __init__(self, budget_s: float, already: float = 0.0) -> None:
+        self.t0 = time.time() - already
+        self.budget = budget_s
+        self.session_start = time.time()
+
+    def elapsed(self) -> float:
+        return time.time() - self.t0
+
+    def session(self) -> float:
+        return time.time() - self.session_start
+
+    def over(self) -> bool:
+        return self.session() >= self.budget

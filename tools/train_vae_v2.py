@@ -1,0 +1,271 @@
+"""Train the rpg-tiny v2 ShapeVAE (the exact `rpg_cli.models.hunyuan.vae.ShapeVAE`) on the shape world.
+
+Data: `runs/world/<split>/geo_*.npz` from tools/make_world_data.py (train for training, val for the
+validation loss); shards are read as they appear, so training can start while the generator runs.
+Each step draws `--batch` shapes at the data cursor in one of three modes (as v1):
+  full          pc_size surface rows (random subset), T FPS queries from a random start; supervision: half
+                near-surface, half uniform volume points (the uniform half teaches the decoder to saturate at
+                +-1 away from the surface, which is what lets hierarchical decoding skip the far field);
+  partial_half  rows visible from 1-4 random directions, Q = T/2 FPS queries from index 0 (as the pipeline
+  partial_T     encodes), or Q = T; supervision near the visible part.
+Loss: L1 between the decoder output and clamp(10 sdf, -1, 1) (positive inside) + kl_weight * KL; bf16
+autocast with fp32 master weights (`--fp32` to compare). Schedule by step (tools/train_common.py).
+
+Resumable: `checkpoints/vae_v2-<size>/ckpt.pt` (model, optimiser with bf16 moments, step, schedule total,
+data cursor, RNG states) + curve.json/png; `--minutes` bounds this sitting, SIGTERM saves and exits.
+The best weights by validation L1 are exported to runs/vae_v2-<size>/best.pt (with scale_factor = 1 / std
+of posterior means over training shapes); tools/ship_tiny.py ships from there.
+
+Usage: python tools/train_vae_v2.py --size m --minutes 150 --total-steps 40000
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import tiny_common as C  # noqa: E402
+import train_common as T  # noqa: E402
+from rpg_cli.models.hunyuan.vae import ShapeVAE  # noqa: E402
+
+BASE = dict(
+    embed_dim=32, pc_sharpedge_size=0, point_feats=4, downsample_ratio=8, geo_decoder_downsample_ratio=1,
+    geo_decoder_mlp_expand_ratio=4, geo_decoder_ln_post=True, num_freqs=8, include_pi=False, qkv_bias=False,
+    qk_norm=True, label_type="binary", drop_path_rate=0.0, scale_factor=1.0, use_ln_post=True,
+    num_encoder_layers=1,
+)
+SIZES: dict[str, dict] = {
+    "s": dict(BASE, num_latents=256, width=128, heads=4, num_decoder_layers=4, pc_size=4096),
+    "m": dict(BASE, num_latents=512, width=256, heads=8, num_decoder_layers=4, pc_size=4096),
+    "l": dict(BASE, num_latents=512, width=384, heads=8, num_decoder_layers=6, pc_size=4096),
+}
+KEEP_SURFACE, KEEP_VOLUME = 8192, 4096  # samples per shape kept in memory
+
+
+class WorldGeo:
+    """The geo shards of one split in memory (float16, subsampled to KEEP), in plan-item order."""
+
+    def __init__(self, root: Path, split: str) -> None:
+        self.dir = root / split
+        self.files: list[Path] = []
+        self.parts: dict[str, list[np.ndarray]] = {}
+        self.cat: dict[str, np.ndarray] = {}
+        self.refresh()
+
+    def refresh(self) -> int:
+        new = sorted(p for p in self.dir.glob("geo_*.npz") if p not in self.files)
+        for p in new:
+            try:
+                d = np.load(p)
+                arrays = {k: d[k] for k in d.files}
+            except Exception:  # being written
+                continue
+            self.files.append(p)
+            for k, v in arrays.items():
+                if k in ("surf", "near", "near_sdf"):  # every other sample: near[j] stays the jitter of surf[j]
+                    v = v[:, :: max(1, v.shape[1] // KEEP_SURFACE)]  # and both noise levels are kept
+                elif k in ("vol", "vol_sdf"):
+                    v = v[:, :KEEP_VOLUME]
+                self.parts.setdefault(k, []).append(v)
+        if new:
+            order = np.argsort(np.concatenate(self.parts["item"]), kind="stable")
+            self.cat = {k: np.concatenate(v)[order] for k, v in self.parts.items()}
+        return len(self)
+
+    def __len__(self) -> int:
+        return int(self.cat["item"].shape[0]) if self.cat else 0
+
+
+def make_batch(D: dict, ids: np.ndarray, rng: np.random.Generator, mode: str, n_sup: int, pc: int, T_: int):
+    """-> surface rows [B, pc, 7], queries [B, Q, 7], xyz [B, M, 3], sdf [B, M]."""
+    q_count = T_ if mode in ("full", "partial_T") else T_ // 2
+    surfs, queries, xyzs, sdfs = [], [], [], []
+    n_near = n_sup // 2
+    n_vol = n_sup - n_near
+    for i in ids:
+        surf = D["surf"][i].astype(np.float32)
+        near, near_sdf = D["near"][i].astype(np.float32), D["near_sdf"][i].astype(np.float32)
+        vol, vol_sdf = D["vol"][i].astype(np.float32), D["vol_sdf"][i].astype(np.float32)
+        if mode == "full":
+            rows = surf[rng.choice(surf.shape[0], pc, replace=False)]
+            start = int(rng.integers(0, pc))
+            j = rng.choice(near.shape[0], n_near, replace=False)
+            k = rng.choice(vol.shape[0], n_vol, replace=False)
+            xyz, sdf = np.concatenate([near[j], vol[k]]), np.concatenate([near_sdf[j], vol_sdf[k]])
+        else:
+            centers = C.random_view_dirs(int(rng.integers(1, 5)), rng) * rng.uniform(2.5, 4.0)
+            vis = np.flatnonzero(C.visible_mask(surf[:, :3], surf[:, 3:], centers))
+            if vis.size < 64:
+                vis = np.arange(surf.shape[0])
+            rows = surf[rng.choice(vis, pc, replace=vis.size < pc)]
+            start = 0
+            # near samples were drawn around surf[j] in order (the first halves match): keep those of visible points
+            nvis = vis[vis < near.shape[0]]
+            j = rng.choice(nvis, n_near, replace=nvis.size < n_near) if nvis.size else rng.choice(near.shape[0], n_near)
+            dmin, _ = cKDTree(surf[vis[:: max(1, vis.size // 1024)], :3]).query(vol, k=1)
+            pool = np.flatnonzero(dmin < 0.15)
+            if pool.size == 0:
+                pool = j
+                xyz_v, sdf_v = near, near_sdf
+            else:
+                xyz_v, sdf_v = vol, vol_sdf
+            k = rng.choice(pool, n_vol, replace=pool.size < n_vol)
+            xyz, sdf = np.concatenate([near[j], xyz_v[k]]), np.concatenate([near_sdf[j], sdf_v[k]])
+        rows_t = C.surface_rows(rows)
+        surfs.append(rows_t)
+        queries.append(C.fps_rows(rows_t, q_count, start))
+        xyzs.append(torch.from_numpy(xyz))
+        sdfs.append(torch.from_numpy(sdf))
+    return torch.stack(surfs), torch.stack(queries), torch.stack(xyzs), torch.stack(sdfs)
+
+
+def forward_loss(vae: ShapeVAE, batch, kl_weight: float, sample: bool, bf16: bool):
+    surf, q, xyz, sdf = batch
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        mean, logvar = vae.encode_moments(surf, q)
+        mean, logvar = mean.float(), logvar.float()
+        z = mean + torch.exp(0.5 * logvar) * torch.randn_like(mean) if sample else mean
+        pred = vae.query_sdf(xyz, vae.decode(z)).float()
+    target = (sdf * C.SDF_SCALE).clamp(-1, 1)
+    rec = (pred - target).abs().mean()
+    kl = 0.5 * (mean.square() + logvar.exp() - 1 - logvar).mean()
+    sign = ((pred > 0) == (target > 0)).float().mean()
+    return rec + kl_weight * kl, rec, kl, sign
+
+
+@torch.no_grad()
+def validate(vae: ShapeVAE, val: WorldGeo, n: int, pc: int, T_: int, bf16: bool) -> dict[str, float]:
+    """Posterior-mean L1 and sign accuracy on the first `n` val shapes, full and partial, fixed draws."""
+    vae.eval()
+    out = {}
+    for mode in ("full", "partial_half"):
+        rng = np.random.default_rng(1234)
+        recs, signs = [], []
+        for s0 in range(0, min(n, len(val)), 8):
+            ids = np.arange(s0, min(s0 + 8, n, len(val)))
+            _, rec, _, sign = forward_loss(vae, make_batch(val.cat, ids, rng, mode, 4096, pc, T_), 0.0, False, bf16)
+            recs.append(rec.item() * len(ids))
+            signs.append(sign.item() * len(ids))
+        m = min(n, len(val))
+        out[mode] = sum(recs) / m
+        out[mode + "_sign"] = sum(signs) / m
+    vae.train()
+    return out
+
+
+@torch.no_grad()
+def latent_std(vae: ShapeVAE, data: WorldGeo, pc: int, T_: int, bf16: bool, n: int = 64) -> float:
+    vae.eval()
+    rng = np.random.default_rng(99)
+    zs = []
+    for s0 in range(0, n, 8):
+        ids = np.arange(s0, s0 + 8) % len(data)
+        s, q, _, _ = make_batch(data.cat, ids, rng, "full", 8, pc, T_)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            zs.append(vae.encode(s, q).float())
+    vae.train()
+    return float(torch.cat(zs).std())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", choices=sorted(SIZES), default="m")
+    ap.add_argument("--minutes", type=float, default=30.0, help="wall time of this sitting")
+    ap.add_argument("--total-steps", type=int, default=40000, help="schedule length (kept from the checkpoint)")
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--n-sup", type=int, default=4096)
+    ap.add_argument("--lr", type=float, default=4e-4)
+    ap.add_argument("--kl-weight", type=float, default=1e-5)
+    ap.add_argument("--logvar-bias", type=float, default=-8.0)
+    ap.add_argument("--val-every", type=int, default=250)
+    ap.add_argument("--val-shapes", type=int, default=64)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    ap.add_argument("--data", type=Path, default=C.RUNS / "world")
+    ap.add_argument("--run", type=Path, default=None, help="checkpoint folder (default checkpoints/vae_v2-<size>)")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    run = a.run or T.CHECKPOINTS / f"vae_v2-{a.size}"
+    export_dir = C.RUNS / run.name
+    log = export_dir / "train.log"
+    export_dir.mkdir(parents=True, exist_ok=True)
+    params = SIZES[a.size]
+    vae = ShapeVAE(**params)
+    with torch.no_grad():  # a small posterior std from the start, so sampled latents carry the signal
+        e = params["embed_dim"]
+        vae.pre_kl.weight[e:] *= 0.01
+        vae.pre_kl.bias[e:] = a.logvar_bias
+    opt = torch.optim.AdamW(vae.parameters(), lr=a.lr, weight_decay=0.0)
+    np_rng = np.random.default_rng(a.seed)
+    ckpt = run / "ckpt.pt"
+    if ckpt.exists():
+        st = T.load_checkpoint(ckpt, vae, opt, np_rng)
+        C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
+    else:
+        st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run)})
+    data, val = WorldGeo(a.data, "train"), WorldGeo(a.data, "val")
+    while len(data) < a.batch:
+        time.sleep(20)
+        data.refresh()
+    cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(data), seed=a.seed)
+    n_params = sum(p.numel() for p in vae.parameters())
+    C.log(log, f"size {a.size}: {n_params / 1e6:.2f} M parameters, {len(data)} train / {len(val)} val shapes, "
+               f"bf16 {not a.fp32}")
+    pc, T_ = params["pc_size"], params["num_latents"]
+    stop, timer = T.StopFlag(), T.Timer(a.minutes * 60, st.elapsed)
+    ema = None
+    while st.step < st.total and not stop.stop and not timer.over():
+        if st.step % 200 == 0 and data.refresh() != cursor.n:  # more shards: the cursor covers them from the next epoch
+            cursor.n = len(data)
+        for g in opt.param_groups:
+            g["lr"] = T.lr_at_step(st.step, st.total, a.lr)
+        mode = np_rng.choice(["full", "partial_half", "partial_T"], p=[0.5, 0.35, 0.15])
+        batch = make_batch(data.cat, cursor.take(a.batch), np_rng, mode, a.n_sup, pc, T_)
+        loss, rec, kl, sign = forward_loss(vae, batch, a.kl_weight, True, not a.fp32)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(vae.parameters(), 1.0)
+        opt.step()
+        st.step += 1
+        ema = rec.item() if ema is None else 0.98 * ema + 0.02 * rec.item()
+        if st.step % 25 == 0:
+            C.log(log, f"step {st.step} {mode} rec {rec.item():.4f} ema {ema:.4f} kl {kl.item():.3f} "
+                       f"sign {sign.item():.3f} lr {opt.param_groups[0]['lr']:.2e} {timer.elapsed():.0f}s")
+        if st.step % a.val_every == 0 or st.step == st.total:
+            entry = {"step": st.step, "wall_s": round(timer.elapsed(), 1), "train": ema}
+            if len(val):
+                v = validate(vae, val, a.val_shapes, pc, T_, not a.fp32)
+                entry.update(val=v["full"], **{f"val_{k}": x for k, x in v.items()})
+                if v["full"] < st.best_val:
+                    st.best_val, st.best_step = v["full"], st.step
+                    std = latent_std(vae, data, pc, T_, not a.fp32)
+                    T.atomic_save({"params": dict(params, scale_factor=1.0 / std), "state_dict": vae.state_dict(),
+                                   "meta": {"step": st.step, "val": v, "latent_std": std, "size": a.size,
+                                            "shapes": len(data), "wall_s": timer.elapsed(), "bf16": not a.fp32}},
+                                  export_dir / "best.pt")
+            st.history.append(entry)
+            C.log(log, f"eval {entry}")
+            st.elapsed, st.cursor = timer.elapsed(), cursor.state()
+            T.save_checkpoint(ckpt, vae, opt, st, np_rng)
+            T.write_json(run / "curve.json", st.history)
+            T.draw_curve(st.history, run / "curve.png", f"ShapeVAE v2-{a.size}: L1 to clamp(10 sdf)")
+    st.elapsed, st.cursor = timer.elapsed(), cursor.state()
+    T.save_checkpoint(ckpt, vae, opt, st, np_rng)
+    T.write_json(run / "curve.json", st.history)
+    T.draw_curve(st.history, run / "curve.png", f"ShapeVAE v2-{a.size}: L1 to clamp(10 sdf)")
+    C.log(log, f"stopped at step {st.step} ({'signal' if stop.stop else 'time' if timer.over() else 'done'}), "
+               f"best val {st.best_val:.4f} at step {st.best_step}")
+
+
+if __name__ == "__main__":
+    main()
