@@ -1,20 +1,25 @@
 """Benchmark the CPU renderer: 24 bench-protocol views of a ~50k-face mesh at 512², per backend.
 
 Usage: python tools/bench_render.py [--size 512] [--views 24] [--threads 1]   (0: torch default threads)
-Prints seconds per backend (wall and process CPU), plus a 128² training-size figure.
+Prints seconds per backend (wall and process CPU), plus a 128² training-size figure, and the same
+24 views with the shape's seeded appearance (`--appearance` rendering): opaque (textures, gloss,
+lights) and with its largest material turned to glass (depth peeling, up to 6 layers composited).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
+import random
 import time
 
 import torch
 
 from rpg_cli.corpus import make_shape
 from rpg_cli.render import available_backends, bench_cameras, render_views
-from rpg_cli.render.dataset import normalise_world, yup_to_world
+from rpg_cli.corpus.appearance import draw_glass, shape_appearance
+from rpg_cli.render.dataset import _YUP_TO_WORLD, normalise_world, yup_to_world
 
 
 def main() -> None:
@@ -44,6 +49,18 @@ def main() -> None:
             px = sum(int(r.mask.sum()) for r in out)
             print(f"{backend:8s} {views} views @ {size}²: {wall:6.2f} s wall, {cpu:6.2f} s CPU "
                   f"({wall / views * 1000:.0f} ms/view, {px} object pixels)")
+        app = shape_appearance(shape, v, f)
+        app = dataclasses.replace(app, lighting=app.lighting.rotated(_YUP_TO_WORLD))
+        big = int(torch.bincount(app.face_material).argmax())
+        glass = dataclasses.replace(app, materials=tuple(draw_glass(random.Random(0)) if i == big else m
+                                                         for i, m in enumerate(app.materials)))
+        for name, ap_ in (("opaque", app), ("glass", glass)):
+            render_views(world, f, cams.K[:1], cams.w2c[:1], size, size, appearance=ap_)
+            t0, c0 = time.perf_counter(), time.process_time()
+            out = render_views(world, f, cams.K, cams.w2c, size, size, appearance=ap_, threads=a.threads or None)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            print(f"appearance {name:6s} {views} views @ {size}²: {wall:6.2f} s wall, {cpu:6.2f} s CPU "
+                  f"({wall / views * 1000:.0f} ms/view)")
     t0 = time.perf_counter()
     for seed in range(5):
         make_shape("chair", 200_000 + seed).mesh(128)

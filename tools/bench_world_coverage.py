@@ -93,10 +93,9 @@ def _bank_item(args: tuple[str, int]) -> np.ndarray:
     return pts, distance_grid(pts)
 
 
-def build_bank(n: int, workers: int, cache: Path) -> tuple[list[tuple[str, int]], np.ndarray, np.ndarray]:
-    from rpg_cli.corpus import CATEGORIES, split_seeds
+def build_bank(n: int, workers: int, cache: Path, families: list[str]) -> tuple[list[tuple[str, int]], np.ndarray, np.ndarray]:
+    from rpg_cli.corpus import split_seeds
 
-    families = list(CATEGORIES)
     first = split_seeds("train").start
     plan = [(families[i % len(families)], first + i // len(families)) for i in range(n)]
     tag = hashlib.sha256(json.dumps(plan).encode()).hexdigest()[:12]
@@ -198,6 +197,7 @@ def main() -> None:
     ap.add_argument("--real", type=Path, default=ROOT.parent / "shared" / "data" / "real")
     ap.add_argument("--test-seeds", type=int, default=5)
     ap.add_argument("--families", default="", help="comma list for the generalisation queries (default: all)")
+    ap.add_argument("--bank-families", default="", help="comma list, or 'legacy' (default: every family)")
     ap.add_argument("--icp-top", type=int, default=10)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "coverage")
@@ -206,11 +206,13 @@ def main() -> None:
     a = ap.parse_args()
     import torch
 
-    from rpg_cli.corpus import CATEGORIES
+    from rpg_cli.corpus import CATEGORIES, LEGACY_CATEGORIES
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    plan, bank_pts, bank_grids = build_bank(a.bank, a.workers, a.cache)
+    bank_families = (list(LEGACY_CATEGORIES) if a.bank_families == "legacy"
+                     else [f for f in a.bank_families.split(",") if f] or list(CATEGORIES))
+    plan, bank_pts, bank_grids = build_bank(a.bank, a.workers, a.cache, bank_families)
     bank_pts, bank_grids = torch.from_numpy(bank_pts), torch.from_numpy(bank_grids)
     report: dict = {"bank": a.bank, "families": len(set(p[0] for p in plan)), "protocol": __doc__.split("\n\n")[2]}
     cov = search(_real_queries(a.real), plan, bank_pts, bank_grids, a.icp_top, a.workers, exclude_own=False)
@@ -219,7 +221,7 @@ def main() -> None:
     for r in cov:
         print(f"  {r['query']:10s} CD {r['cd_l1']:.4f}  F@0.1 {r['f_score']:.3f}  nearest {r['nearest']}")
     if not a.skip_generalise:
-        fams = [f for f in a.families.split(",") if f] or list(CATEGORIES)
+        fams = [f for f in a.families.split(",") if f] or bank_families
         gen = search(_test_queries(fams, a.test_seeds), plan, bank_pts, bank_grids, a.icp_top, a.workers, exclude_own=True)
         cds = np.array([r["cd_l1"] for r in gen])
         per_family: dict[str, list[float]] = {}

@@ -1,10 +1,11 @@
 """Write examples/: test-split procedural objects rendered with the bench protocol (24 views, 256²).
 
-Usage: python tools/make_examples.py [--out examples] [--size 256] [--resolution 96]
+Usage: python tools/make_examples.py [--out examples] [--size 256] [--resolution 96] [--appearance]
        python tools/make_examples.py --val 12 --out runs/valset   (the val-split tuning/benchmark set:
        seeds 100001, 100006, ... (step 5), category = LEGACY_CATEGORIES[seed % 14], rpg-tiny v1's rule)
 Reproducible: the objects, cameras (seed 0) and renders are deterministic. Each object becomes
 examples/<category>_<seed>/render_cond/ (000–023.png, transforms.json, mesh.ply = the GT mesh).
+Flat part colours unless --appearance (each object's seeded materials, textures, gloss, glass, lights).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import time
 from pathlib import Path
 
 from rpg_cli.corpus import LEGACY_CATEGORIES, make_shape, split_of
+from rpg_cli.corpus.appearance import shape_appearance
 from rpg_cli.render import write_render_cond
 
 OBJECTS = [("chair", 200_001), ("vase", 200_002), ("car", 200_003), ("lamp", 200_004)]
@@ -25,6 +27,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--resolution", type=int, default=96, help="marching-cubes resolution of the GT mesh")
     ap.add_argument("--val", type=int, default=0, help="write this many val-split objects instead of the examples")
+    ap.add_argument("--appearance", action="store_true", help="render with each object's seeded appearance")
     a = ap.parse_args()
     total = 0
     objects = OBJECTS
@@ -37,7 +40,8 @@ def main() -> None:
         shape = make_shape(category, seed)
         v, f = shape.mesh(a.resolution)
         rc = write_render_cond(a.out / f"{category}_{seed}", v, f, views=24, protocol="bench", size=a.size,
-                               seed=0, colors=shape.vertex_colors(v))
+                               seed=0, colors=shape.vertex_colors(v),
+                               appearance=shape_appearance(shape, v, f) if a.appearance else None)
         size = sum(p.stat().st_size for p in rc.iterdir())
         total += size
         print(f"{rc}: {len(f)} faces, {size / 1e6:.2f} MB, {time.perf_counter() - t0:.1f} s")

@@ -51,7 +51,17 @@ def shape_views(seed: int, views: int, size: int, resolution: int, family: str |
     world, _, _ = normalise_world(yup_to_world(torch.as_tensor(v, dtype=torch.float32)))
     f = torch.as_tensor(f, dtype=torch.long)
     cams = bench_cameras(views=views, size=size, seed=seed)
-    full = render_views(world, f, cams.K, cams.w2c, size, size, vertex_colors=colors)
+    if appearance:  # the shape's seeded materials and lights, moved to the dataset world as `rpg render` does
+        from dataclasses import replace
+
+        from rpg_cli.corpus.appearance import shape_appearance
+        from rpg_cli.render.dataset import _YUP_TO_WORLD
+
+        app = shape_appearance(shape, v, f)
+        app = replace(app, lighting=app.lighting.rotated(_YUP_TO_WORLD))
+        full = render_views(world, f, cams.K, cams.w2c, size, size, appearance=app)
+    else:
+        full = render_views(world, f, cams.K, cams.w2c, size, size, vertex_colors=colors)
     rgba, Ks = [], []
     for i, r in enumerate(full):
         a = r.rgba.numpy()

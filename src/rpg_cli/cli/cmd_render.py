@@ -18,6 +18,24 @@ def load_source(spec: str):
     `corpus:<category>:<seed>` builds a procedural object (mesh at 128³, its part colours); anything
     else is a mesh file (.ply/.obj/.glb/.stl), taken to be Y-up.
     """
+    return _load(spec)[:4]
+
+
+def load_appearance(spec: str, seed: int = 0):
+    """MESH argument -> (vertices, faces, vertex colours | None, description, Appearance).
+
+    A corpus object gets its own seeded appearance (`rpg_cli.corpus.appearance.shape_appearance`,
+    from its family and seed); a mesh file one seeded material and lights for the whole mesh, drawn
+    from `seed` (`mesh_appearance`).
+    """
+    from rpg_cli.corpus.appearance import mesh_appearance, shape_appearance
+
+    v, f, colors, desc, shape = _load(spec)
+    app = shape_appearance(shape, v, f) if shape is not None else mesh_appearance(seed, v, f)
+    return v, f, colors, desc, app
+
+
+def _load(spec: str):
     if spec.startswith("corpus:"):
         from rpg_cli.corpus import make_shape
 
@@ -26,13 +44,13 @@ def load_source(spec: str):
             raise InputError(f"{spec}: a corpus object is written corpus:<category>:<seed>, e.g. corpus:chair:200001")
         shape = make_shape(bits[1], int(bits[2]))
         v, f = shape.mesh(128)
-        return v.numpy(), f.numpy(), shape.vertex_colors(v).numpy(), f"corpus {bits[1]} seed {bits[2]}"
+        return v.numpy(), f.numpy(), shape.vertex_colors(v).numpy(), f"corpus {bits[1]} seed {bits[2]}", shape
     from rpg_cli.io.mesh import load_mesh
 
     v, f = load_mesh(Path(spec))
     if len(f) == 0:
         raise InputError(f"{spec}: mesh has no faces")
-    return v, f, None, spec
+    return v, f, None, spec, None
 
 
 def render(
@@ -41,27 +59,38 @@ def render(
     views: int = typer.Option(24, "--views", help="Number of views."),
     protocol: str = typer.Option("bench", "--protocol", help="Camera protocol: bench (24-view benchmark) or train."),
     size: int = typer.Option(512, "--size", help="Image width and height in pixels."),
-    seed: int = typer.Option(0, "--seed", help="Camera seed."),
+    seed: int = typer.Option(0, "--seed", help="Camera seed (and, for a mesh file, the --appearance seed)."),
+    appearance: bool = typer.Option(
+        False, "--appearance",
+        help="Seeded materials, textures, gloss, glass and lights instead of flat colours (a corpus object's "
+             "from its family and seed; a mesh file's: one material drawn from --seed)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     verbose: bool = typer.Option(False, "-v", "--verbose", help="Show tracebacks of internal errors."),
 ) -> None:
     """Render MESH with a seeded camera protocol into DIR/render_cond/ (RGBA PNGs, transforms.json,
-    mesh.ply), the layout `rpg reconstruct` reads. The mesh is normalised into [-0.5, 0.5]."""
+    mesh.ply), the layout `rpg reconstruct` reads. The mesh is normalised into [-0.5, 0.5]. Flat
+    colours and one headlight unless --appearance."""
 
     def body() -> None:
         from rpg_cli.render import make_cameras, write_render_cond
 
         cams = make_cameras(protocol, views, size, seed)  # validates the flags before any heavy work
         t0 = time.perf_counter()
-        v, f, colors, desc = load_source(mesh)
+        app = None
+        if appearance:
+            v, f, colors, desc, app = load_appearance(mesh, seed)
+        else:
+            v, f, colors, desc = load_source(mesh)
         path = write_render_cond(out, v, f, views=views, protocol=protocol, size=size, seed=seed,
-                                 colors=colors, cameras=cams)
+                                 colors=colors, cameras=cams, appearance=app)
         secs = time.perf_counter() - t0
         if json_out:
             emit_json({"render_cond": str(path), "source": desc, "views": views, "protocol": protocol,
-                       "size": size, "seed": seed, "vertices": int(len(v)), "faces": int(len(f)),
+                       "size": size, "seed": seed, "appearance": appearance,
+                       "vertices": int(len(v)), "faces": int(len(f)),
                        "seconds": round(secs, 3)})
         else:
-            CONSOLE.print(f"[bold green]rendered[/] {desc}: {views} {protocol} views at {size}² → {path} ({secs:.1f} s)")
+            look = " with its appearance" if appearance else ""
+            CONSOLE.print(f"[bold green]rendered[/] {desc}{look}: {views} {protocol} views at {size}² → {path} ({secs:.1f} s)")
 
     run_guarded(body, verbose)

@@ -18,6 +18,7 @@ import json
 import os
 import shutil
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -27,11 +28,13 @@ from PIL import Image
 from rpg_cli.checks import check_shape
 from rpg_cli.errors import InputError
 from rpg_cli.io.mesh import mesh_bytes
+from rpg_cli.render.appearance import Appearance
 from rpg_cli.render.protocols import CameraSet, make_cameras
 from rpg_cli.render.raster import render_views
 
 Tensor = torch.Tensor
 _GL_FLIP = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))
+_YUP_TO_WORLD = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # d -> R·d as `yup_to_world`
 
 
 def yup_to_world(p: Tensor) -> Tensor:
@@ -63,12 +66,14 @@ def c2w_opengl(w2c: Tensor) -> Tensor:
 
 def write_render_cond(
     out_dir: str | Path, vertices, faces, views: int = 24, protocol: str = "bench", size: int = 512,
-    seed: int = 0, colors=None, cameras: CameraSet | None = None,
+    seed: int = 0, colors=None, cameras: CameraSet | None = None, appearance: Appearance | None = None,
 ) -> Path:
     """Render a Y-up mesh (vertices [V, 3], faces [F, 3]) into `out_dir/render_cond/`; returns that path.
 
     `colors`: vertex colours [V, 3] (RGB in [0, 1] or uint8) or None (grey). `cameras` overrides the
-    protocol (dataset-world CameraSet). The folder is built in a temporary sibling and renamed into
+    protocol (dataset-world CameraSet). `appearance` (materials per face, lights in the input mesh's
+    frame, textures in its `tex_coords` or else the input vertices' frame) replaces `colors` in the
+    renders; `mesh.ply` still gets `colors`. The folder is built in a temporary sibling and renamed into
     place, so a crash never leaves a half-written `render_cond/`; an existing one is replaced.
     """
     v = torch.as_tensor(np.asarray(vertices), dtype=torch.float32)
@@ -81,7 +86,12 @@ def write_render_cond(
         raise InputError("mesh: has non-finite vertices")
     world, scale, offset = normalise_world(yup_to_world(v))
     cams = cameras if cameras is not None else make_cameras(protocol, views, size, seed)
-    results = render_views(world, f, cams.K, cams.w2c, cams.width, cams.height, vertex_colors=colors)
+    if appearance is None:
+        results = render_views(world, f, cams.K, cams.w2c, cams.width, cams.height, vertex_colors=colors)
+    else:
+        app = replace(appearance, lighting=appearance.lighting.rotated(_YUP_TO_WORLD),
+                      tex_coords=appearance.tex_coords if appearance.tex_coords is not None else v)
+        results = render_views(world, f, cams.K, cams.w2c, cams.width, cams.height, appearance=app)
     c2w = c2w_opengl(cams.w2c)
 
     out = Path(out_dir)

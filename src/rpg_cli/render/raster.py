@@ -4,6 +4,10 @@ No GPU, display or Blender. Perspective pinhole camera in OpenCV convention: `w2
 camera (x right, y down, z forward), `K` [3, 3] in pixels of the rendered image, and pixel (row i,
 column j) is the sample point (u, v) = (j + 0.5, i + 0.5), so a principal point of (W/2, H/2) is the
 image centre. Shading is Lambert + ambient, two-sided (a back face is lit as if it faced the camera).
+
+With `appearance=` (`rpg_cli.render.appearance`) the faces get materials instead: procedural 3D
+textures, Blinn-Phong gloss, several coloured lights, and transparency composited front to back over
+the k front-most fragments of each pixel (depth peeling). Without it the renders are unchanged.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from typing import Optional, Sequence
 import torch
 
 from rpg_cli.checks import check_shape
+from rpg_cli.render.appearance import Appearance, shade_fragments
 
 Tensor = torch.Tensor
 DEFAULT_COLOR = (0.72, 0.72, 0.72)
@@ -42,6 +47,11 @@ class RenderResult:
     length), +inf where empty; normal [H, W, 3] float32: unit world-space geometric normal of the
     visible face (as wound; outward for an outward-wound mesh), 0 where empty; mask [H, W] bool;
     face_id [H, W] int64: index of the visible face, −1 where empty.
+
+    With an appearance, depth, normal, mask and face_id are those of the FIRST surface, glass
+    included (the mask is the silhouette of the mesh); opaque_depth [H, W] float32 is the camera z of
+    the first opaque surface (+inf where the ray meets only glass or nothing). Without one,
+    opaque_depth is None.
     """
 
     rgba: Tensor
@@ -49,6 +59,7 @@ class RenderResult:
     normal: Tensor
     mask: Tensor
     face_id: Tensor
+    opaque_depth: Optional[Tensor] = None
 
 
 def rasterize(
@@ -61,6 +72,55 @@ def rasterize(
     are skipped (no clipping). `max_fragments` bounds the memory of one batch of faces.
     """
     H, W = int(height), int(width)
+    zbuf = torch.full((H * W,), float("inf"))
+    fbuf = torch.full((H * W,), -1, dtype=torch.long)
+    for pix, depth, f in _fragment_chunks(vertices, faces, K, w2c, W, H, near, max_fragments):
+        zc = torch.full((H * W,), float("inf")).scatter_reduce_(0, pix, depth, "amin")
+        win = depth <= zc[pix]
+        fc = torch.full((H * W,), -1, dtype=torch.long)
+        fc[pix[win]] = f[win]
+        better = zc < zbuf
+        zbuf = torch.where(better, zc, zbuf)
+        fbuf = torch.where(better, fc, fbuf)
+    return zbuf.reshape(H, W), fbuf.reshape(H, W)
+
+
+def rasterize_fragments(
+    vertices: Tensor, faces: Tensor, K: Tensor, w2c: Tensor, width: int, height: int,
+    near: float = 1e-4, max_fragments: int = 2_000_000,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Every fragment, not just the nearest: -> (pixel index i·W + j [M] int64, camera z [M] float32,
+    face [M] int64), in no particular order; same sampling rule and skipping as `rasterize`."""
+    chunks = list(_fragment_chunks(vertices, faces, K, w2c, int(width), int(height), near, max_fragments))
+    if not chunks:
+        return torch.zeros(0, dtype=torch.long), torch.zeros(0), torch.zeros(0, dtype=torch.long)
+    return tuple(torch.cat([c[k] for c in chunks]) for k in range(3))
+
+
+def peel_layers(pix: Tensor, depth: Tensor, face: Tensor, k: int, merge_rel: float = 1e-5) -> tuple[Tensor, ...]:
+    """Depth peeling of fragments (see `rasterize_fragments`): the k front-most fragments of each pixel.
+
+    Returns (pix, depth, face, rank) sorted by pixel, then depth; rank 0 is the nearest. Fragments of
+    one pixel closer than `merge_rel`·depth behind the previous one count once (a pixel centre on an
+    edge shared by two faces is one surface, not two layers).
+    """
+    order = torch.argsort(depth, stable=True)
+    order = order[torch.argsort(pix[order], stable=True)]
+    pix, depth, face = pix[order], depth[order], face[order]
+    if pix.numel() > 1:
+        same = pix[1:] == pix[:-1]
+        dup = same & (depth[1:] - depth[:-1] <= merge_rel * depth[1:].abs())
+        keep = torch.cat([torch.ones(1, dtype=torch.bool), ~dup])
+        pix, depth, face = pix[keep], depth[keep], face[keep]
+    _, counts = torch.unique_consecutive(pix, return_counts=True)
+    starts = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(pix.numel()) - torch.repeat_interleave(starts, counts)
+    sel = rank < int(k)
+    return pix[sel], depth[sel], face[sel], rank[sel]
+
+
+def _fragment_chunks(vertices, faces, K, w2c, W: int, H: int, near: float, max_fragments: int):
+    """Yield the inside fragments of the faces, batch by batch: (pixel index [N], camera z [N], face [N])."""
     R, t = w2c[:3, :3], w2c[:3, 3]
     vc = vertices @ R.T + t
     z = vc[:, 2]
@@ -81,10 +141,8 @@ def rasterize(
     bh = (y1 - y0 + 1).clamp(min=0)
     ok = (fz.min(1).values > near) & (area.abs() > 1e-9) & (bw > 0) & (bh > 0)
     fidx = ok.nonzero().squeeze(1)
-    zbuf = torch.full((H * W,), float("inf"))
-    fbuf = torch.full((H * W,), -1, dtype=torch.long)
     if fidx.numel() == 0:
-        return zbuf.reshape(H, W), fbuf.reshape(H, W)
+        return
     inv_area = 1.0 / area[fidx]
     # edge k is opposite vertex k: w_k(p) = (x_j − x_i)(p_y − y_i) − (y_j − y_i)(p_x − x_i) for (i, j) = (k+1, k+2)
     rows = []
@@ -117,18 +175,8 @@ def rasterize(
         vals = torch.bmm(coef[rep].view(n, 4, 3), pvec[:, :, None])[:, :, 0]  # [N, 4]: b0, b1, b2, 1/z
         inside = (vals[:, :3] >= 0).all(1)
         sel = inside.nonzero().squeeze(1)
-        pix = (py[sel] * W + px[sel])
-        depth = 1.0 / vals[sel, 3]
-        f = fidx[rep[sel]]
-        zc = torch.full((H * W,), float("inf")).scatter_reduce_(0, pix, depth, "amin")
-        win = depth <= zc[pix]
-        fc = torch.full((H * W,), -1, dtype=torch.long)
-        fc[pix[win]] = f[win]
-        better = zc < zbuf
-        zbuf = torch.where(better, zc, zbuf)
-        fbuf = torch.where(better, fc, fbuf)
+        yield py[sel] * W + px[sel], 1.0 / vals[sel, 3], fidx[rep[sel]]
         start = stop
-    return zbuf.reshape(H, W), fbuf.reshape(H, W)
 
 
 def vertex_normals(vertices: Tensor, faces: Tensor) -> Tensor:
@@ -185,7 +233,7 @@ def raycast(intersector, vertices: Tensor, faces: Tensor, K: Tensor, w2c: Tensor
 def render_views(
     vertices, faces, Ks, w2cs, width: int, height: int,
     vertex_colors=None, face_colors=None, light: Light = Light(), smooth: bool = True, backend: str = "auto",
-    threads: Optional[int] = 1,
+    threads: Optional[int] = 1, appearance: Optional[Appearance] = None,
 ) -> list[RenderResult]:
     """Render one mesh from several cameras: Ks [N, 3, 3], w2cs [N, 4, 4]; see `render_mesh`.
 
@@ -196,18 +244,18 @@ def render_views(
     """
     if threads is None:
         return _render_views(vertices, faces, Ks, w2cs, width, height, vertex_colors, face_colors, light,
-                             smooth, backend)
+                             smooth, backend, appearance)
     before = torch.get_num_threads()
     torch.set_num_threads(int(threads))
     try:
         return _render_views(vertices, faces, Ks, w2cs, width, height, vertex_colors, face_colors, light,
-                             smooth, backend)
+                             smooth, backend, appearance)
     finally:
         torch.set_num_threads(before)
 
 
 def _render_views(vertices, faces, Ks, w2cs, width, height, vertex_colors, face_colors, light, smooth,
-                  backend) -> list[RenderResult]:
+                  backend, appearance=None) -> list[RenderResult]:
     vertices = torch.as_tensor(vertices, dtype=torch.float32)
     faces = torch.as_tensor(faces, dtype=torch.long)
     Ks = torch.as_tensor(Ks, dtype=torch.float32)
@@ -237,22 +285,32 @@ def _render_views(vertices, faces, Ks, w2cs, width, height, vertex_colors, face_
     fn_all = torch.linalg.cross(tri_all[:, 1] - tri_all[:, 0], tri_all[:, 2] - tri_all[:, 0])
     fn_all = fn_all / fn_all.norm(dim=-1, keepdim=True).clamp(min=1e-12)
     vn = vertex_normals(vertices, faces) if smooth else None
+    layered = False
+    if appearance is not None:
+        appearance = _check_appearance(appearance, vertices, faces)
+        layered = appearance.transparent()
 
     out = []
     H, W = int(height), int(width)
     for K, w2c in zip(Ks, w2cs):
+        if layered:  # transparency needs every fragment: always the z-buffer's
+            out.append(_render_layered(vertices, faces, K, w2c, W, H, fn_all, vn, appearance))
+            continue
         if intersector is not None:
             depth, fid = raycast(intersector, vertices, faces, K, w2c, W, H)
         else:
             depth, fid = rasterize(vertices, faces, K, w2c, W, H)
-        out.append(_shade(vertices, faces, K, w2c, depth, fid, fn_all, vn, vcol, fcol, light))
+        if appearance is not None:
+            out.append(_shade_opaque(vertices, faces, K, w2c, depth, fid, fn_all, vn, appearance))
+        else:
+            out.append(_shade(vertices, faces, K, w2c, depth, fid, fn_all, vn, vcol, fcol, light))
     return out
 
 
 def render_mesh(
     vertices, faces, K, w2c, width: int, height: int,
     vertex_colors=None, face_colors=None, light: Light = Light(), smooth: bool = True, backend: str = "auto",
-    threads: Optional[int] = 1,
+    threads: Optional[int] = 1, appearance: Optional[Appearance] = None,
 ) -> RenderResult:
     """Render a triangle mesh on the CPU.
 
@@ -261,6 +319,9 @@ def render_mesh(
     (uniform grey). `smooth` shades with interpolated vertex normals (the `normal` output stays the
     face normal). `backend`: "zbuffer" (torch rasteriser; "auto" picks it: fastest by measurement,
     tools/bench_render.py) or "embree" (ray casting through trimesh, needs the optional embreex).
+    `appearance` (`rpg_cli.render.appearance.Appearance`): materials, textures, lights and
+    transparency instead of the colours and `light` (which it then overrides); with a transparent
+    material the z-buffer backend is used whatever `backend` says.
     Inputs may be NumPy or torch; see `RenderResult` for the outputs.
     """
     K = torch.as_tensor(K, dtype=torch.float32)
@@ -268,7 +329,7 @@ def render_mesh(
     check_shape(K, "[3, 3]", "K")
     check_shape(w2c, "[4, 4]", "w2c")
     return render_views(vertices, faces, K[None], w2c[None], width, height, vertex_colors, face_colors,
-                        light, smooth, backend, threads)[0]
+                        light, smooth, backend, threads, appearance)[0]
 
 
 def _shade(vertices, faces, K, w2c, depth, fid, fn_all, vn, vcol, fcol, light: Light) -> RenderResult:
@@ -313,6 +374,112 @@ def _shade(vertices, faces, K, w2c, depth, fid, fn_all, vn, vcol, fcol, light: L
     px = torch.cat([shade, torch.ones(shade.shape[0], 1)], -1)
     rgba[mask] = (px * 255 + 0.5).to(torch.uint8)
     return RenderResult(rgba, depth, normal, mask, fid)
+
+
+def _check_appearance(app: Appearance, vertices: Tensor, faces: Tensor) -> Appearance:
+    if not isinstance(app, Appearance):
+        raise ValueError(f"appearance must be an rpg_cli.render.appearance.Appearance, got {type(app).__name__}")
+    check_shape(app.face_material, f"[{faces.shape[0]}]", "appearance.face_material")
+    if app.face_material.numel() and (int(app.face_material.min()) < 0
+                                      or int(app.face_material.max()) >= len(app.materials)):
+        raise ValueError(f"appearance.face_material indexes materials out of range [0, {len(app.materials)})")
+    if app.tex_coords is not None:
+        check_shape(app.tex_coords, f"[{vertices.shape[0]}, 3]", "appearance.tex_coords")
+    return app
+
+
+def _material_fragments(vertices, faces, K, w2c, px, py, depth, f, vn, app: Appearance):
+    """Shade fragments at pixels (px, py) [M] with camera z `depth` [M] on faces f [M]:
+    -> (diffuse [M, 3], specular [M, 3], alpha [M]) of `shade_fragments`."""
+    R, t = w2c[:3, :3], w2c[:3, 3]
+    pix = torch.stack([px.float() + 0.5, py.float() + 0.5, torch.ones(px.shape[0])], -1)
+    hit = (pix @ torch.linalg.inv(K).T * depth[:, None] - t) @ R  # world hit points [M, 3]
+    fv = faces[f]
+    bary = _barycentric(hit, vertices[fv])
+    tex = app.tex_coords if app.tex_coords is not None else vertices
+    uvw = (bary[:, :, None] * tex[fv]).sum(1)
+    tri = vertices[fv]
+    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn = fn / fn.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    if vn is not None:
+        sn = (bary[:, :, None] * vn[fv]).sum(1)
+        sn = sn / sn.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    else:
+        sn = fn
+    view = (-R.T @ t) - hit
+    view = view / view.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    sn = torch.where((sn * view).sum(-1, keepdim=True) < 0, -sn, sn)  # two-sided
+    return shade_fragments(app, app.face_material[f], uvw, sn, view, R)
+
+
+def _to_rgba(rgb: Tensor, alpha: Tensor) -> Tensor:
+    """[P, 3] RGB and [P] alpha in [0, 1] -> [P, 4] uint8 (rounded as the flat path rounds)."""
+    px = torch.cat([rgb.clamp(0, 1), alpha.clamp(0, 1)[:, None]], -1)
+    return (px * 255 + 0.5).to(torch.uint8)
+
+
+def _shade_opaque(vertices, faces, K, w2c, depth, fid, fn_all, vn, app: Appearance) -> RenderResult:
+    """Material shading of the visible (opaque) faces of one view."""
+    H, W = depth.shape
+    mask = fid >= 0
+    rgba = torch.zeros(H, W, 4, dtype=torch.uint8)
+    normal = torch.zeros(H, W, 3)
+    if bool(mask.any()):
+        f = fid[mask]
+        normal[mask] = fn_all[f]
+        ii, jj = mask.nonzero(as_tuple=True)
+        diffuse, spec, _ = _material_fragments(vertices, faces, K, w2c, jj, ii, depth[mask], f, vn, app)
+        rgba[mask] = _to_rgba(diffuse + spec, torch.ones(f.shape[0]))
+    return RenderResult(rgba, depth, normal, mask, fid, opaque_depth=depth.clone())
+
+
+def _render_layered(vertices, faces, K, w2c, W: int, H: int, fn_all, vn, app: Appearance) -> RenderResult:
+    """One view with transparency: depth-peel the k front-most fragments of each pixel, drop those
+    behind the first opaque one, shade the rest and composite them front to back."""
+    HW = H * W
+    pix, z, fc = rasterize_fragments(vertices, faces, K, w2c, W, H)
+    opaque_mat = torch.tensor([m.opacity >= 1.0 for m in app.materials])
+    opq = opaque_mat[app.face_material[fc]]
+    opaque_depth = torch.full((HW,), float("inf")).scatter_reduce_(0, pix[opq], z[opq], "amin")
+    k = int(app.layers)
+    pix, z, fc, rank = peel_layers(pix, z, fc, k)
+    opq = opaque_mat[app.face_material[fc]]
+    first_opaque = torch.full((HW,), k, dtype=torch.long).scatter_reduce_(0, pix[opq], rank[opq], "amin")
+    keep = rank <= first_opaque[pix]
+    pix, z, fc, rank = pix[keep], z[keep], fc[keep], rank[keep]
+
+    front = rank == 0
+    depth = torch.full((HW,), float("inf"))
+    fid = torch.full((HW,), -1, dtype=torch.long)
+    depth[pix[front]] = z[front]
+    fid[pix[front]] = fc[front]
+    mask = fid >= 0
+    normal = torch.zeros(HW, 3)
+    normal[mask] = fn_all[fid[mask]]
+    rgba = torch.zeros(HW, 4, dtype=torch.uint8)
+    if pix.numel():
+        diffuse, spec, alpha = _material_fragments(vertices, faces, K, w2c, pix % W, pix // W, z, fc, vn, app)
+        prem = alpha[:, None] * diffuse + spec
+        T = torch.ones(HW)
+        C = torch.zeros(HW, 3)
+        for r in range(k):  # front to back; each pixel holds at most one fragment of each rank
+            sel = (rank == r).nonzero().squeeze(1)
+            if sel.numel() == 0:
+                break
+            p = pix[sel]
+            C[p] += T[p, None] * prem[sel]
+            T[p] = T[p] * (1.0 - alpha[sel])
+        C, T = C[mask], T[mask]
+        if app.backdrop is not None:
+            rgb = C + T[:, None] * torch.tensor(app.backdrop, dtype=torch.float32)
+            a = torch.ones(C.shape[0])
+        else:
+            a = 1.0 - T
+            rgb = C / a.clamp(min=1e-12)[:, None]
+        rgba[mask] = _to_rgba(rgb, a)
+        rgba[mask & (rgba[:, 3] == 0)] = 0  # fully clear: store RGB 0 as on empty pixels
+    return RenderResult(rgba.reshape(H, W, 4), depth.reshape(H, W), normal.reshape(H, W, 3), mask.reshape(H, W),
+                        fid.reshape(H, W), opaque_depth=opaque_depth.reshape(H, W))
 
 
 def _barycentric(p: Tensor, tri: Tensor) -> Tensor:
