@@ -13,6 +13,9 @@ import pytest
 # One intra-op thread: on a loaded 2-core machine two OpenMP threads spin against each other and
 # small ops get ~100× slower; results are only compared within one thread count anyway.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# `--dtype auto` resolves to fp32 in tests on every CPU (no native-bf16 flags); tests of the bf16/fp16
+# paths set RPG_CPU_FLAGS themselves
+os.environ.setdefault("RPG_CPU_FLAGS", "")
 try:
     import torch
 

@@ -229,6 +229,8 @@ FLAG_CASES = {
     "unknown_device": (["--device", "tpu"], "--device"),
     "unknown_until": (["--until", "polish"], "--until"),
     "negative_c_min": (["--c-min", "-1"], "--c-min"),
+    "unknown_color": (["--color", "rainbow"], "--color"),
+    "no_color_and_color": (["--no-color", "--color", "points"], "--no-color"),
 }
 
 
@@ -251,6 +253,23 @@ def test_output_paths(models, tmp_path):
     d = tmp_path / "adir.ply"
     d.mkdir()
     assert_refused(run_cli(recon_args(models, OBJ, d, "--views", "9,18")), "adir.ply")
+
+
+def test_stl_holds_no_colour(models, tmp_path):
+    """The default colouring with an .stl output warns once and writes the mesh; asking for colour
+    explicitly with .stl is bad input."""
+    out = tmp_path / "m.stl"
+    for mode in ("views", "points"):
+        line = assert_refused(run_cli(recon_args(models, OBJ, out, "--views", "9,18", "--color", mode)), "--color", "STL",
+                              out=out)
+        assert mode in line
+    res = run_cli(recon_args(models, OBJ, out, "--views", "9,18"))
+    assert res.exit_code == 0, res.output
+    warnings = [ln for ln in res.output.splitlines() if ln.startswith("warning:")]
+    assert len(warnings) == 1 and "STL" in warnings[0] and "colour" in warnings[0], res.output
+    assert out.is_file() and not list(tmp_path.glob("*.rpg/08_color.*.npz"))  # nothing was coloured
+    res = run_cli(recon_args(models, OBJ, out, "--views", "9,18", "--no-color"))
+    assert res.exit_code == 0 and "warning:" not in res.output
 
 
 def test_cuda_without_a_gpu_is_a_clear_error(models, tmp_path):

@@ -184,7 +184,9 @@ def test_failed_row_is_recorded_and_skipped(run, tmp_path, monkeypatch):
 
     calls = []
 
-    def empty(params, workdir, **kw):
+    def empty(params, workdir, until=None, **kw):
+        if until == "reconstruct":  # the bench's first pass (every object's reconstruction) runs for real
+            return None
         calls.append(params.init)
         raise EmptySurfaceError("the decoded field has no surface at level 0")
 

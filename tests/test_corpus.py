@@ -94,6 +94,10 @@ def test_determinism_and_seed_variation():
 
 @pytest.mark.parametrize("category", CATEGORIES)
 def test_structure_varies_across_seeds(category):
+    from rpg_cli.corpus.families_solids import SINGLE_PRIMITIVE
+
+    if category in SINGLE_PRIMITIVE:
+        pytest.skip("one primitive by design: its proportions are tested in test_corpus_families.py")
     counts = {len(_parts(category, s)) for s in range(16)}
     assert len(counts) >= 2, counts
 

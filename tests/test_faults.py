@@ -32,7 +32,8 @@ from conftest import REAL
 
 OBJ = REAL / "1b81d3db" / "render_cond"
 LONG = bool(os.environ.get("RPG_FAULTS_LONG"))
-STAGE_FILES = ("00_segment", "01_reconstruct", "02_select", "03_encode", "04_invert", "05_modulate", "06_denoise", "07_extract")
+STAGE_FILES = ("00_segment", "01_reconstruct", "02_select", "03_encode", "04_invert", "05_modulate", "06_denoise", "07_extract",
+               "08_color")  # the eight stages, then the colouring step
 runner = CliRunner()
 
 
@@ -376,7 +377,7 @@ def test_readonly_work_dir_refuses(random_models, tmp_path, readonly_dir):
 
 @pytest.mark.parametrize(
     "cached,victim,named",
-    [(6, ".06_denoise.", "06_denoise"), (8, ".last_chain.json.", "last_chain.json"), (8, ".out.ply.", "out.ply")],
+    [(6, ".06_denoise.", "06_denoise"), (9, ".last_chain.json.", "last_chain.json"), (9, ".out.ply.", "out.ply")],
     ids=["artifact", "record", "mesh"],
 )
 def test_full_disk_is_one_line_and_loses_nothing(random_models, reference, tmp_path, monkeypatch, cached, victim, named):

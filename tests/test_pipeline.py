@@ -140,3 +140,70 @@ def test_points_source_follows_the_recon_checkpoint(base, random_models, tmp_pat
     read_recon_config.cache_clear()
     with pytest.raises(RpgError, match="points_from"):
         run_pipeline(replace(base, recon_weights=str(ph)), tmp_path / "w3", until="reconstruct")
+
+
+# -- the colouring step after extract ---------------------------------------------------------------
+def colour_records(result) -> list[tuple[str, bool]]:
+    return [(r.stage, r.cached) for r in result.output_records]
+
+
+def test_colour_step_is_cached_after_extract(base, tmp_path):
+    """Colouring follows extract as an output step: keyed by extract, segment and reconstruct and its
+    own mode; changing only the mode recomputes only it; `--force extract` redoes it; status lists it."""
+    wd = tmp_path / "c"
+    first = run_pipeline(base, wd)
+    assert [r.stage for r in first.records] == list(STAGE_NAMES)  # the eight stages as before
+    assert colour_records(first) == [("color", False)]
+    col = first.artifacts["color"]
+    assert set(col.header["inputs"]) == {"segment", "reconstruct", "extract"}
+    assert col.header["inputs"]["extract"] == first.artifacts["extract"].key
+    n = len(first.artifacts["extract"]["vertices"])
+    assert col["colors"].shape in ((n, 3), (0, 3)) and col.header["meta"]["used"] in ("views", "points", "mean")
+    assert list(wd.glob("08_color.*.npz"))
+    again = run_pipeline(base, wd)
+    assert computed(again) == [] and colour_records(again) == [("color", True)]
+    points = run_pipeline(replace(base, color="points"), wd)
+    assert computed(points) == [] and colour_records(points) == [("color", False)]
+    assert points.artifacts["color"].header["meta"]["used"] == "points"
+    assert colour_records(run_pipeline(base, wd)) == [("color", True)]  # each mode keeps its artifact
+    assert computed(run_pipeline(replace(base, octree_resolution=40), wd)) == ["extract"]
+    forced = run_pipeline(base, wd, force="extract")
+    assert computed(forced) == ["extract"] and colour_records(forced) == [("color", False)]
+    assert colour_records(run_pipeline(base, wd, force="color")) == [("color", False)]
+    none = run_pipeline(replace(base, color="none"), wd)
+    assert computed(none) == [] and none.output_records == [] and "color" not in none.artifacts
+    assert colour_records(run_pipeline(base, wd, until="extract")) == []
+    res = CliRunner().invoke(app, ["status", str(wd), "--json"])
+    import json
+
+    rows = json.loads(res.stdout)["stages"]
+    assert [r["stage"] for r in rows] == list(STAGE_NAMES) and rows[-1]["state"] == "done"
+    run_pipeline(base, wd)
+    rows = json.loads(CliRunner().invoke(app, ["status", str(wd), "--json"]).stdout)["stages"]
+    assert [r["stage"] for r in rows] == [*STAGE_NAMES, "color"] and {r["state"] for r in rows} == {"done"}
+
+
+def test_reconstruct_writes_colours_and_reports_them(base, tmp_path):
+    import json
+
+    from rpg_cli.io.mesh import load_mesh_with_colors
+
+    args = ["reconstruct", str(OBJ), "--views", "9,18", "--steps", "2", "--octree-resolution", "32",
+            "--weights", base.weights, "--recon-weights", base.recon_weights, "--json"]
+    out = tmp_path / "c.ply"
+    res = CliRunner().invoke(app, [*args, "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert [s["stage"] for s in doc["stages"]] == list(STAGE_NAMES)
+    color = doc["color"]
+    assert color["mode"] == "views" and color["key"] and len(color["views"]) == 2
+    assert {"view", "image", "iou", "iou_raw", "weight", "used"} <= set(color["views"][0])
+    v, _, c = load_mesh_with_colors(out)
+    assert (c is not None) == (color["used"] != "none") and (c is None or c.shape == (len(v), 3))
+    res = CliRunner().invoke(app, [a for a in args if a != "--json"] + ["-o", str(out)])
+    assert res.exit_code == 0 and "silhouette IoU" in res.output  # the summary shows each view's quality
+    assert any(line.split("│")[1].strip() == "color" for line in res.output.splitlines() if line.count("│") > 2)
+    grey = tmp_path / "g.ply"
+    res = CliRunner().invoke(app, [*args, "-o", str(grey), "--no-color"])
+    assert res.exit_code == 0 and json.loads(res.stdout)["color"] is None
+    assert load_mesh_with_colors(grey)[2] is None

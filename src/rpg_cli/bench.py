@@ -19,9 +19,10 @@ but not the device or paths. Files in the output folder (all written atomically)
 - `rows.jsonl`  every finished row, one JSON object a line (the resume store: a rerun skips its keys)
 - `rows.csv`    the rows of this run, flat (one column per metric, per-stage seconds / cached flags)
 - `table.md`    rows = configurations; mean CD ↓ / F@τ ↑ over the objects, counts
-- `grid.png`    error-coloured renders, objects × configurations (tiles under `tiles/`)
+- `grid.png`    renders of the meshes in their vertex colours (`--color views`, the default), objects ×
+                configurations (tiles under `tiles/`; the error-coloured render of each beside it, `.error.png`)
 - `bench.json`  the manifest: settings, configurations, objects, row keys, the table (read by merge)
-- `meshes/<object>/<configuration>.<param_hash>.ply`  the generated meshes (canonical cube)
+- `meshes/<object>/<configuration>.<param_hash>.ply`  the generated meshes (canonical cube, vertex colours)
 
 `merge_outputs` combines the output folders of `--shard i/N` runs into the same files (and the same
 `table.md`) as one unsharded run. No function here prints: progress goes through `on_event`.
@@ -264,9 +265,18 @@ def _weights_ids(base: RunParams) -> dict[str, str]:
     }
 
 
+def _resolved_dtypes(base: RunParams) -> dict[str, str]:
+    """{"recon_dtype", "shape_dtype"}: `--dtype` resolved for each checkpoint (InputError if unrunnable)."""
+    from rpg_cli.stages.common import StageContext
+
+    ctx = StageContext(params=base, device=base.device)
+    return {f"{which}_dtype": ctx.dtype(which) for which in ("recon", "shape")}
+
+
 def param_hash(params: RunParams, spec: BenchSpec, weights_ids: Mapping[str, str], gt_digest: str) -> str:
     """12 hex digits identifying everything that changes one row's numbers (not device, not paths)."""
-    rec = {k: v for k, v in asdict(params).items() if k not in ("images", "device", "weights", "recon_weights")}
+    # `dtype` as resolved per checkpoint is in `weights_ids` (`auto` and what it resolves to share rows)
+    rec = {k: v for k, v in asdict(params).items() if k not in ("images", "device", "weights", "recon_weights", "dtype")}
     rec["images"] = [Path(f).name for f in params.images]
     rec["gt_points"] = bool(params.gt_points)
     rec["gt_cameras"] = bool(params.gt_cameras)
@@ -293,6 +303,7 @@ def plan(spec: BenchSpec) -> tuple[list[str], list[PlannedRow]]:
         raise InputError(f"--threshold: must be positive, got {spec.threshold}")
     objects = shard_objects(discover_objects(spec.dataset), *spec.shard)
     wids = _weights_ids(spec.base)
+    dtypes: dict[str, str] | None = None  # resolved at the first row (after its inputs are checked)
     rows: list[PlannedRow] = []
     for obj in objects:
         cond = Path(spec.dataset) / obj / "render_cond"
@@ -325,7 +336,9 @@ def plan(spec: BenchSpec) -> tuple[list[str], list[PlannedRow]]:
                 p.validate()
             except InputError as e:
                 raise InputError(f"{obj}: {e}") from None
-            rows.append(PlannedRow(obj, cfg, p, gt, param_hash(p, spec, wids, gt_digest)))
+            if dtypes is None:  # a dtype the device cannot run: exit 2 before any row runs
+                dtypes = _resolved_dtypes(spec.base)
+            rows.append(PlannedRow(obj, cfg, p, gt, param_hash(p, spec, {**wids, **dtypes}, gt_digest)))
     return objects, rows
 
 
@@ -361,22 +374,23 @@ class BenchResult:
 
 
 class _Models:
-    """Models loaded once for the whole bench (every row uses the same weights and device)."""
+    """One stage context for the whole bench (every row uses the same weights, device and dtype), so
+    each model loads once: the rows' reconstructions run first, then their shape stages, and the
+    context keeps one network family in memory at a time (`StageContext.model_events` logs it)."""
 
     def __init__(self) -> None:
-        self.shape = None
-        self.recon = None
-        self.identities: dict[str, str] = {}
+        self.ctx = None
 
     def context(self, params: RunParams):
         from rpg_cli.stages.common import StageContext
 
-        ctx = StageContext(params=params, device=params.device)
-        ctx._shape_model, ctx._recon_model, ctx._identities = self.shape, self.recon, self.identities
-        return ctx
+        if self.ctx is None:
+            self.ctx = StageContext(params=params, device=params.device)
+        self.ctx.params = params
+        return self.ctx
 
     def keep(self, ctx) -> None:
-        self.shape, self.recon = ctx._shape_model, ctx._recon_model
+        self.ctx = ctx
 
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -450,6 +464,7 @@ def _run_bench(spec: BenchSpec, emit: Event) -> BenchResult:
 
     emit("plan", {"objects": len(objects), "rows": len(planned), "todo": sum(not done(p) for p in planned)})
     models = _Models()
+    first = _reconstruct_first(spec, objects, [p for p in planned if not done(p)], models, emit)
     computed = skipped = 0
     for k, obj in enumerate(objects):
         emit("object", {"name": obj, "index": k, "total": len(objects)})
@@ -459,7 +474,7 @@ def _run_bench(spec: BenchSpec, emit: Event) -> BenchResult:
                 emit("row", {"row": store[pr.key], "skipped": True})
                 continue
             emit("row_start", {"object": obj, "configuration": pr.config.name})
-            row = _run_row(pr, spec, models, emit)
+            row = _run_row(pr, spec, models, emit, first.pop(obj, {}))
             store[row["key"]] = row
             _write_jsonl(out / ROWS_JSONL, store.values())
             computed += 1
@@ -479,9 +494,32 @@ def _run_bench(spec: BenchSpec, emit: Event) -> BenchResult:
     return res
 
 
-def _run_row(pr: PlannedRow, spec: BenchSpec, models: _Models, emit: Event) -> dict[str, Any]:
+def _reconstruct_first(spec: BenchSpec, objects: Sequence[str], todo: Sequence[PlannedRow], models: _Models,
+                       emit: Event) -> dict[str, dict[str, dict[str, Any]]]:
+    """Run segment + reconstruct of every object with a row to compute, before any shape stage, so the
+    reconstruction model loads once and is released once. Returns {object: {stage: record}} of the
+    stages computed here (the object's first row reports them instead of its cache hits)."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for k, obj in enumerate(objects):
+        pr = next((p for p in todo if p.object == obj), None)
+        if pr is None:
+            continue
+        emit("reconstruct", {"name": obj, "index": k, "total": len(objects)})
+        workdir = spec.work / obj
+        workdir.parent.mkdir(parents=True, exist_ok=True)
+        on_stage = lambda stage, event, info: emit("stage", {"stage": stage, "event": event, "info": dict(info)})  # noqa: E731
+        res = run_pipeline(pr.params, workdir, until="reconstruct", on_event=on_stage, ctx=models.context(pr.params))
+        if res is not None:
+            out[obj] = {r.stage: {"key": r.key[:12], "cached": False, "seconds": round(r.seconds, 4), "nfe": r.nfe}
+                        for r in res.records if not r.cached}
+    return out
+
+
+def _run_row(pr: PlannedRow, spec: BenchSpec, models: _Models, emit: Event,
+             first: Mapping[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     """One (object, configuration): pipeline, evaluation, mesh + tile. An extraction without surface
-    (or a mesh the evaluation rejects) is a failed row, not an error of the bench."""
+    (or a mesh the evaluation rejects) is a failed row, not an error of the bench. `first`: the records
+    of stages `_reconstruct_first` computed for this row (they replace its cache hits)."""
     from rpg_cli.io.mesh import load_mesh, mesh_bytes
     from rpg_cli.mesh.marching import EmptySurfaceError
 
@@ -515,7 +553,7 @@ def _run_row(pr: PlannedRow, spec: BenchSpec, models: _Models, emit: Event) -> d
     stages: dict[str, dict[str, Any]] = {}
 
     def on_stage(stage: str, event: str, info: Mapping[str, Any]) -> None:
-        if event == "done":
+        if event == "done" and stage in STAGE_NAMES:  # the output step `color` is reported apart
             stages[stage] = {"key": None, "cached": bool(info["cached"]), "seconds": round(float(info["seconds"]), 4),
                              "nfe": int(info.get("nfe", 0))}
         emit("stage", {"stage": stage, "event": event, "info": dict(info)})
@@ -535,6 +573,9 @@ def _run_row(pr: PlannedRow, spec: BenchSpec, models: _Models, emit: Event) -> d
     if result is not None:
         for r in result.records:
             stages[r.stage] = {"key": r.key[:12], "cached": r.cached, "seconds": round(r.seconds, 4), "nfe": r.nfe}
+            if r.cached and r.stage in (first or {}) and first[r.stage]["key"] == r.key[:12]:
+                stages[r.stage] = dict(first[r.stage])
+                row["seconds_pipeline"] = round(row["seconds_pipeline"] + first[r.stage]["seconds"], 4)
     row["stages"] = stages
     row["cache_hits"] = sum(s["cached"] for s in stages.values())
     row["computed_stages"] = sum(not s["cached"] for s in stages.values())
@@ -551,7 +592,12 @@ def _run_row(pr: PlannedRow, spec: BenchSpec, models: _Models, emit: Event) -> d
         from rpg_cli.metrics.evaluate import evaluate_meshes, error_vertex_colors
 
         (out / mesh_rel).parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(out / mesh_rel, mesh_bytes(v.astype(np.float32), f, "ply"))
+        from rpg_cli.stages.color import vertex_colors
+
+        vcol = vertex_colors(result.artifacts.get("color"), len(v))
+        if "color" in result.artifacts:
+            row["color"] = result.artifacts["color"].header.get("meta", {}).get("used")
+        atomic_write_bytes(out / mesh_rel, mesh_bytes(v.astype(np.float32), f, "ply", vcol))
         row["mesh"] = str(mesh_rel)
         gv, gf = load_mesh(pr.gt_mesh)
         res = evaluate_meshes((v, f), (gv, gf), samples=spec.samples, threshold=spec.threshold, align=True,
@@ -562,8 +608,13 @@ def _run_row(pr: PlannedRow, spec: BenchSpec, models: _Models, emit: Event) -> d
         v_n, _, colors = error_vertex_colors(res, v, vmax=spec.threshold)
         tile_rel = Path("tiles") / pr.object / f"{pr.config.name}.{pr.param_hash}.png"
         (out / tile_rel).parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(out / tile_rel, _png(render_tile(v_n, f, colors, spec.tile_size)))
+        # the grid shows each mesh in its vertex colours; the error colouring goes beside it (.error.png)
+        atomic_write_bytes(out / tile_rel, _png(render_tile(v_n, f, colors if vcol is None else vcol, spec.tile_size)))
         row["tile"] = str(tile_rel)
+        if vcol is not None:
+            err_rel = tile_rel.with_suffix(".error.png")
+            atomic_write_bytes(out / err_rel, _png(render_tile(v_n, f, colors, spec.tile_size)))
+            row["error_tile"] = str(err_rel)
     except InputError as e:
         if type(e).__name__ in ("WeightsError", "CacheLockedError"):
             raise
@@ -805,7 +856,7 @@ def _merge(shards: Sequence[str | Path], manifests: list[dict[str, Any]], out: P
                              f"in two shards ({prev} vs {r['key']})")
     # relative mesh/tile paths now refer to `out`
     for r in rows:
-        for col in ("mesh", "tile"):
+        for col in ("mesh", "tile", "error_tile"):
             if r.get(col):
                 r[col] = os.path.relpath(roots[r["key"]] / r[col], out)
     _write_jsonl(out / ROWS_JSONL, rows)

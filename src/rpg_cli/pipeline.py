@@ -9,6 +9,9 @@
     7. denoise      the multi-view DiT from Z_noise (t: 0 → 1) with classifier-free guidance
     8. extract      SDF decoded on a grid (hierarchically), marching cubes at 0
 
+then the output steps, cached the same way (`OUTPUT_STEPS`):
+    color           vertex colours from the input views (or the cloud's nearest points) for the mesh
+
 A stage is a function ``run(ctx, inputs, params) -> StageOutput`` from its input artifacts and its own
 parameters to one artifact (see `stages/`). `run_pipeline` computes each stage's cache key from its
 parameters, the keys of its inputs and the identity of the weights it uses, reuses the artifact when
@@ -26,6 +29,7 @@ from typing import Any, Callable, Mapping
 
 from rpg_cli.cache import Artifact, WorkDir, cache_key, failpoint, remove_stale_temporaries
 from rpg_cli.errors import InputError
+from rpg_cli.stages import color as color_step
 from rpg_cli.stages import (
     denoise,
     encode,
@@ -53,7 +57,14 @@ STAGES = {
 STAGE_NAMES = tuple(STAGES)
 STAGE_INDEX = {name: i for i, name in enumerate(STAGE_NAMES)}
 
+#: Output steps after the eight stages (same module interface, cached the same way, numbered on):
+#: `color` gives the extracted mesh its vertex colours (`--color views|points|none`).
+OUTPUT_STEPS = {"color": color_step}
+STEP_INDEX = {**STAGE_INDEX, **{name: len(STAGE_NAMES) + i for i, name in enumerate(OUTPUT_STEPS)}}
+COLOR_MODES = color_step.MODES
+
 INITS = ("random", "inv", "pad", "interp")
+DTYPE_CHOICES = ("auto", "fp32", "bf16", "fp16")
 MAPPINGS = ("linear", "sigmoid", "exp")
 OCTREE_PRESETS = (196, 256, 384)
 
@@ -125,8 +136,16 @@ class RunParams:
     """Keep small disconnected mesh fragments."""
     max_faces: int | None = None
     """Decimate the mesh to at most this many faces."""
+    color: str = "views"
+    """Vertex colours: views (the input views through the run's cameras) | points (nearest points of
+    the cloud) | none."""
     device: str = "cpu"
     """Resolved torch device."""
+    dtype: str = "auto"
+    """auto | fp32 | bf16 | fp16: the dtype the networks' weights are held in, resolved per checkpoint
+    (`rpg_cli.models.precision`; auto: fp16 on CUDA, the checkpoint's `rpg.cpu_dtype` or native bf16 on CPU)."""
+    tokens: int | None = None
+    """Latent tokens T of generation (default: the VAE's `num_latents`); fewer is faster and coarser."""
 
     def validate(self) -> "RunParams":
         """Check every argument once, up front (STYLE: diffusers `check_inputs`)."""
@@ -165,8 +184,20 @@ class RunParams:
             raise InputError(f"--conf-drop: must be in [0, 100), got {self.conf_drop_percentile}")
         if self.max_faces is not None and self.max_faces < 4:
             raise InputError(f"--max-faces: must be ≥ 4, got {self.max_faces}")
+        if self.color not in COLOR_MODES:
+            raise InputError(f"--color: unknown mode {self.color!r}; choose one of {', '.join(COLOR_MODES)}")
         if self.query_tokens is not None and self.query_tokens < 1:
             raise InputError(f"--query-tokens: must be ≥ 1, got {self.query_tokens}")
+        if self.dtype not in DTYPE_CHOICES:
+            raise InputError(f"--dtype: unknown dtype {self.dtype!r}; choose one of {', '.join(DTYPE_CHOICES)}")
+        if self.tokens is not None:
+            if self.tokens < 2:
+                raise InputError(f"--tokens: must be ≥ 2, got {self.tokens}")
+            if self.query_tokens is not None and self.query_tokens > self.tokens:
+                raise InputError(f"--query-tokens: must be ≤ --tokens ({self.tokens}), got {self.query_tokens}")
+            if self.tokens % 2 and self.query_tokens is None and self.init in ("pad", "interp"):
+                raise InputError(f"--tokens: --init {self.init} inverts half the tokens; give an even count "
+                                 f"(or --query-tokens), got {self.tokens}")
         if self.cloud is None and not self.images:
             raise InputError("no input images")
         if self.images and not 0 <= self.cond_view < len(self.images):
@@ -196,13 +227,18 @@ class StageRecord:
 class RunResult:
     workdir: Path
     records: list[StageRecord] = field(default_factory=list)
+    """the eight stages' records (those that ran)"""
+    output_records: list[StageRecord] = field(default_factory=list)
+    """the output steps' records (`color`)"""
     artifacts: dict[str, Artifact] = field(default_factory=dict)
     params: "RunParams | None" = None
     """the parameters as run: checkpoint recommendations (guidance, points_from) filled in"""
+    dtypes: dict[str, str] = field(default_factory=dict)
+    """`--dtype` resolved per checkpoint the run's networks use: {"recon" | "shape": "fp32" | "bf16" | "fp16"}"""
 
     @property
     def total_seconds(self) -> float:
-        return sum(r.seconds for r in self.records)
+        return sum(r.seconds for r in self.records + self.output_records)
 
 
 def active_stages(params: RunParams, start: str | None = None) -> list[str]:
@@ -231,14 +267,16 @@ def run_pipeline(
 ) -> RunResult:
     """Run (or resume) the pipeline in `workdir`; returns per-stage records and the artifacts.
 
-    `force` recomputes from that stage on; `until` stops after it. `on_event(stage, event, info)` is
-    called with event "start", "progress" (info: completed, total), "done".
+    `force` recomputes from that stage (or output step) on; `until` stops after it. The output steps
+    (`color`) follow `extract` whenever it runs. `on_event(stage, event, info)` is called with event
+    "start", "progress" (info: completed, total), "done".
     """
     params.validate()
     for flag, name in (("--force", force), ("--until", until)):
-        if name is not None and name not in STAGES:
-            raise InputError(f"{flag}: unknown stage {name!r}; stages are {', '.join(STAGE_NAMES)}")
-    names = stages if stages is not None else active_stages(params)
+        if name is not None and name not in STEP_INDEX:
+            raise InputError(f"{flag}: unknown stage {name!r}; stages are {', '.join(STEP_INDEX)}")
+    names = list(stages if stages is not None else active_stages(params))
+    names += output_steps(params, names)
     if until is not None:
         if until not in names:
             raise InputError(f"--until: stage {until!r} does not run with these settings ({', '.join(names)})")
@@ -253,8 +291,9 @@ def run_pipeline(
     else:
         ctx.params = params
     check_view_limits(params, ctx, names)
+    dtypes = resolve_dtypes(params, ctx, names)  # a dtype the device cannot run: bad input, before any work
     ctx.on_event = emit
-    result = RunResult(workdir=Path(workdir), params=params)
+    result = RunResult(workdir=Path(workdir), params=params, dtypes=dtypes)
     wd = WorkDir(workdir, warn=warn)
     with wd:
         remove_stale_temporaries(wd.path)
@@ -262,8 +301,8 @@ def run_pipeline(
         forcing = False
         chain = []
         for name in names:
-            module = STAGES[name]
-            index = STAGE_INDEX[name]
+            module = STAGES.get(name) or OUTPUT_STEPS[name]
+            index = STEP_INDEX[name]
             forcing = forcing or (force == name)
             input_names = [n for n in module.inputs(params) if n in names or n in keys]
             missing = [n for n in module.inputs(params) if n not in keys and n in names]
@@ -298,7 +337,7 @@ def run_pipeline(
             seconds = time.perf_counter() - t0
             result.artifacts[name] = art
             rec = StageRecord(stage=name, key=key, cached=cached, seconds=seconds, nfe=nfe)
-            result.records.append(rec)
+            (result.records if name in STAGES else result.output_records).append(rec)
             emit(name, "done", {"cached": cached, "seconds": seconds, "nfe": nfe})
             chain.append(
                 {
@@ -313,6 +352,23 @@ def run_pipeline(
             )
         wd.record_chain(chain, {"run": _params_record(params)})
     return result
+
+
+def output_steps(params: RunParams, names: list[str]) -> list[str]:
+    """The output steps that follow these stages: `color` after `extract` unless `--color none`."""
+    return ["color"] if "extract" in names and params.color != "none" else []
+
+
+def resolve_dtypes(params: RunParams, ctx: StageContext, names: list[str]) -> dict[str, str]:
+    """The dtype of each checkpoint these stages run ({"recon": "fp32", "shape": "bf16"}), from the
+    `<which>_dtype` entries of their weights keys: only stages that run a network have one."""
+    out: dict[str, str] = {}
+    for name in names:
+        module = STAGES.get(name) or OUTPUT_STEPS[name]
+        for k, v in module.weights(params, ctx).items():
+            if k.endswith("_dtype"):
+                out[k[: -len("_dtype")]] = v
+    return out
 
 
 def recommended_guidance(params: RunParams) -> float:
@@ -358,7 +414,7 @@ def check_view_limits(params: RunParams, ctx: StageContext, names: list[str]) ->
 def _need(result: RunResult, wd: WorkDir, name: str, key: str) -> Artifact:
     art = result.artifacts.get(name)
     if art is None or art.key != key:  # pragma: no cover - loaded in order above
-        art = wd.load(STAGE_INDEX[name], name, key)
+        art = wd.load(STEP_INDEX[name], name, key)
         if art is None:
             raise RuntimeError(f"artifact {name} vanished during the run")
     return art
@@ -377,6 +433,8 @@ def default_workdir(output: str | Path) -> Path:
 __all__ = [
     "STAGES",
     "STAGE_NAMES",
+    "OUTPUT_STEPS",
+    "COLOR_MODES",
     "RunParams",
     "RunResult",
     "StageRecord",

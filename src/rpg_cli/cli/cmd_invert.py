@@ -9,6 +9,7 @@ from typing import Optional
 
 import typer
 
+from rpg_cli.cli.color_flags import COLOR_HELP, NO_COLOR_HELP
 from rpg_cli.cli.common import emit_json, run_guarded
 from rpg_cli.errors import InputError
 
@@ -34,8 +35,11 @@ def invert(
     knn: int = typer.Option(15, "--knn", help="Neighbours averaged into a query's confidence."),
     query_tokens: Optional[int] = typer.Option(None, "--query-tokens", help="Inverted tokens (default: half the latent tokens)."),
     octree_resolution: int = typer.Option(256, "--octree-resolution", help="Grid resolution (with --mesh)."),
+    color: Optional[str] = typer.Option(None, "--color", help=COLOR_HELP + " Without --images: the cloud's own colours, if it has any."),
+    no_color: bool = typer.Option(False, "--no-color", help=NO_COLOR_HELP),
     weights: Optional[Path] = typer.Option(None, "--weights", help="Hunyuan3D-2.1 folder (default: rpg-tiny)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
+    dtype: str = typer.Option("auto", "--dtype", help="auto | fp32 | bf16 | fp16: dtype of the networks' weights (norms, softmax, the ODE state and the SDF grid stay fp32). auto: fp16 on CUDA; on a CPU the checkpoint's rpg.cpu_dtype, else bf16 with native bf16 (AMX/AVX512-BF16), else fp32."),
     work_dir: Optional[Path] = typer.Option(None, "--work-dir", help="Stage cache folder (default: <output>.rpg/)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress output."),
@@ -57,6 +61,9 @@ def invert(
             raise InputError(f"{output}: the noise output must be a .npz file")
         check_output_path(output.with_suffix(".glb"), None)
         mesh_fmt = check_output_path(mesh, None) if mesh is not None else None
+        from rpg_cli.cli.color_flags import resolve_color
+
+        color_mode = resolve_color(color, no_color, mesh, mesh_fmt)
         files: list[Path] = []
         gt_cam = None
         if images is not None:
@@ -85,8 +92,10 @@ def invert(
             knn=knn,
             query_tokens=query_tokens,
             diffusion="multi" if gt_cam else "single",
+            color=color_mode,
             weights=str(weights) if weights else None,
             device=resolve_device(device),
+            dtype=dtype,
         ).validate()
         wd = work_dir or default_workdir(output)
         stages = ["segment"] if files else []

@@ -8,6 +8,7 @@ from typing import List, Optional
 
 import typer
 
+from rpg_cli.cli.color_flags import COLOR_HELP, NO_COLOR_HELP
 from rpg_cli.cli.common import emit_json, run_guarded
 
 
@@ -41,15 +42,18 @@ def reconstruct(
     points_from: Optional[str] = typer.Option(None, "--points-from", help="depth (depth × predicted cameras) | point_head (the point map). Default: the reconstruction checkpoint's recommendation (depth for VGGT-1B; rpg-tiny records its own)."),
     conf_drop: float = typer.Option(20.0, "--conf-drop", help="Drop this lowest-confidence percentile of the reconstructed points."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
+    dtype: str = typer.Option("auto", "--dtype", help="auto | fp32 | bf16 | fp16: dtype of the networks' weights (norms, softmax, the ODE state and the SDF grid stay fp32). auto: fp16 on CUDA; on a CPU the checkpoint's rpg.cpu_dtype, else bf16 with native bf16 (AMX/AVX512-BF16), else fp32."),
     fmt: Optional[str] = typer.Option(None, "--format", help="glb | obj | ply | stl (default: from the output suffix)."),
     work_dir: Optional[Path] = typer.Option(None, "--work-dir", help="Stage cache folder (default: <output>.rpg/ beside the output)."),
-    force: Optional[str] = typer.Option(None, "--force", help="Recompute from this stage on."),
-    until: Optional[str] = typer.Option(None, "--until", help="Stop after this stage."),
+    force: Optional[str] = typer.Option(None, "--force", help="Recompute from this stage on (a stage, or color: the colouring after extract)."),
+    until: Optional[str] = typer.Option(None, "--until", help="Stop after this stage (--until extract: no colouring)."),
     keep_floaters: bool = typer.Option(False, "--keep-floaters", help="Keep small disconnected fragments."),
     max_faces: Optional[int] = typer.Option(None, "--max-faces", help="Decimate to at most this many faces."),
+    color: Optional[str] = typer.Option(None, "--color", help=COLOR_HELP),
+    no_color: bool = typer.Option(False, "--no-color", help=NO_COLOR_HELP),
     save_points: Optional[Path] = typer.Option(None, "--save-points", help="Also write the reconstructed point cloud (.ply)."),
-    save_cameras: Optional[Path] = typer.Option(None, "--save-cameras", help="Also write the predicted cameras as a transforms.json."),
-    preview: Optional[Path] = typer.Option(None, "--preview", help="Write a PNG: the input views beside four renders of the result."),
+    save_cameras: Optional[Path] = typer.Option(None, "--save-cameras", help="Also write the run's cameras as a transforms.json (per frame fl_x, fl_y, cx, cy, w, h in the original images' pixels)."),
+    preview: Optional[Path] = typer.Option(None, "--preview", help="Write a PNG: each input view beside the coloured result from its camera, and two novel views."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object (outputs, timings, cache hits, parameters) on stdout."),
     quiet: bool = typer.Option(False, "-q", "--quiet", help="No progress output."),
     verbose: bool = typer.Option(False, "-v", "--verbose", help="More output (and tracebacks of internal errors)."),
@@ -63,6 +67,9 @@ def reconstruct(
 
         t0 = time.perf_counter()
         out_fmt = check_output_path(output, fmt)
+        from rpg_cli.cli.color_flags import resolve_color
+
+        color_mode = resolve_color(color, no_color, output, out_fmt)
         files, view_ids = resolve_images(images, views)
         cv = 0
         if cond_view is not None:
@@ -105,7 +112,9 @@ def reconstruct(
             conf_drop_percentile=conf_drop,
             keep_floaters=keep_floaters,
             max_faces=max_faces,
+            color=color_mode,
             device=resolve_device(device),
+            dtype=dtype,
         ).validate()
         wd = work_dir or default_workdir(output)
         summary, _ = execute(

@@ -16,7 +16,8 @@ def load_source(spec: str):
     """MESH argument -> (vertices [V, 3], faces [F, 3], vertex colours [V, 3] | None, description).
 
     `corpus:<category>:<seed>` builds a procedural object (mesh at 128³, its part colours); anything
-    else is a mesh file (.ply/.obj/.glb/.stl), taken to be Y-up.
+    else is a mesh file (.ply/.obj/.glb/.stl), taken to be Y-up, with its colours (vertex or face
+    colours, or a texture sampled at the vertices) when it has any.
     """
     return _load(spec)[:4]
 
@@ -45,12 +46,12 @@ def _load(spec: str):
         shape = make_shape(bits[1], int(bits[2]))
         v, f = shape.mesh(128)
         return v.numpy(), f.numpy(), shape.vertex_colors(v).numpy(), f"corpus {bits[1]} seed {bits[2]}", shape
-    from rpg_cli.io.mesh import load_mesh
+    from rpg_cli.io.mesh import load_mesh_with_colors
 
-    v, f = load_mesh(Path(spec))
+    v, f, colors = load_mesh_with_colors(Path(spec))  # vertex/face colours or a texture, kept in the renders
     if len(f) == 0:
         raise InputError(f"{spec}: mesh has no faces")
-    return v, f, None, spec, None
+    return v, f, colors, spec, None
 
 
 def render(

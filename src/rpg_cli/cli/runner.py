@@ -96,6 +96,8 @@ def summary_table(result: RunResult) -> Table:
         table.add_column(col, justify="right" if col in ("seconds", "network evals") else "left")
     for r in result.records:
         table.add_row(r.stage, "cached" if r.cached else "computed", f"{r.seconds:.2f}", str(r.nfe), r.key[:12])
+    for r in result.output_records:  # output steps after the stages (colour)
+        table.add_row(r.stage, "cached" if r.cached else "computed", f"{r.seconds:.2f}", str(r.nfe), r.key[:12])
     table.add_row("total", "", f"{result.total_seconds:.2f}", str(sum(r.nfe for r in result.records)), "")
     return table
 
@@ -132,12 +134,13 @@ def execute(
     if output is not None and "extract" in arts:
         from rpg_cli.cache import atomic_write_bytes, remove_dead_temporaries
         from rpg_cli.io.mesh import mesh_bytes
+        from rpg_cli.stages.color import vertex_colors
 
         v = np.asarray(arts["extract"]["vertices"], np.float32)
         f = np.asarray(arts["extract"]["faces"], np.int64)
         remove_dead_temporaries(output)  # a killed earlier run's half-written mesh
         try:
-            atomic_write_bytes(output, mesh_bytes(v, f, fmt))
+            atomic_write_bytes(output, mesh_bytes(v, f, fmt, vertex_colors(arts.get("color"), len(v))))
         except OSError as e:
             raise InputError(f"{output}: cannot write the mesh ({e.strerror or e}); the work directory keeps every stage") from None
         outputs["mesh"] = str(output)
@@ -153,15 +156,22 @@ def execute(
     if save_cameras is not None and "reconstruct" in arts:
         from rpg_cli.stages.reconstruct import write_cameras_json
 
-        write_cameras_json(save_cameras, arts["reconstruct"], params)
+        write_cameras_json(save_cameras, arts["reconstruct"], params, arts.get("segment"))
         outputs["cameras"] = str(save_cameras)
     if preview is not None and "extract" in arts:
         from rpg_cli.render.preview import write_preview
 
-        write_preview(preview, arts)
+        write_preview(preview, arts, params)
         outputs["preview"] = str(preview)
+    from rpg_cli.cli.color_flags import color_summary, color_table
+
+    color = color_summary(result)
+    for note in (color or {}).get("notes", []):
+        warn(f"colour: {note}")
     if not quiet:
         CONSOLE.print(summary_table(result))
+        if color_table(color) is not None:
+            CONSOLE.print(color_table(color))
         for name, path in outputs.items():
             CONSOLE.print(f"[bold green]✓[/] {name}: {path}")
     summary = {
@@ -172,8 +182,10 @@ def execute(
             for r in result.records
         ],
         "cache_hits": sum(r.cached for r in result.records),
+        "color": color,
         "params": {k: v for k, v in _record(params).items() if k != "device"},
         "device": params.device,
+        "dtypes": dict(result.dtypes),
     }
     return summary, result
 

@@ -190,13 +190,29 @@ def _image_size(path: Path) -> tuple[int, int]:
         raise InputError(f"{path}: cannot read image size ({e})") from None
 
 
+def _pinhole(frame: dict, path: Path, j: int) -> torch.Tensor | None:
+    """A frame's `fl_x, fl_y, cx, cy` (with `w`, `h`) as K [3, 3], or None when it does not give them all."""
+    keys = ("fl_x", "fl_y", "cx", "cy", "w", "h")
+    if not all(k in frame for k in keys):
+        return None
+    try:
+        fx, fy, cx, cy, w, h = (float(frame[k]) for k in keys)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: frame {j} has non-numeric fl_x/fl_y/cx/cy/w/h") from None
+    if not (fx > 0 and fy > 0 and w >= 1 and h >= 1) or not all(map(math.isfinite, (cx, cy))):
+        raise InputError(f"{path}: frame {j} intrinsics must be positive and finite")
+    return torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
 def load_transforms(
     path: str | Path, width: int | None = None, height: int | None = None
 ) -> DatasetCameras:
     """`transforms.json` (or the folder holding it) -> DatasetCameras.
 
     Each frame's `transform_matrix` is a Blender/OpenGL camera-to-world (Z-up world); `camera_angle_x`
-    (per frame or top level) the full horizontal FOV. The image size is read from the image files
+    (per frame or top level) the full horizontal FOV. A frame with nerfstudio's `fl_x`, `fl_y`, `cx`,
+    `cy`, `w`, `h` (as `rpg reconstruct --save-cameras` writes) uses those intrinsics instead. The
+    image size is taken from `w`/`h` when every frame has them, else read from the image files,
     unless `width` and `height` are both given.
     """
     p = Path(path)
@@ -227,14 +243,21 @@ def load_transforms(
         files.append(str(f.resolve()))
         c2ws.append(m)
         fovs.append(fov)
+    pinhole = [_pinhole(fr, p, j) for j, fr in enumerate(frames)]
     if width is None or height is None:
-        sizes = {_image_size(Path(f)) for f in files}
+        if all(k is not None for k in pinhole):
+            sizes = {(int(fr["w"]), int(fr["h"])) for fr in frames}
+        else:
+            sizes = {_image_size(Path(f)) for f in files}
         if len(sizes) != 1:
             raise InputError(f"{p}: images have different sizes {sorted(sizes)}")
         width, height = sizes.pop()
     c2w = torch.stack(c2ws)
     w2c = invert_se3(opengl_to_opencv_c2w(c2w)).to(torch.float32)
     k = intrinsics_from_fov(torch.tensor(fovs), int(width), int(height))
+    for j, kj in enumerate(pinhole):
+        if kj is not None:  # nerfstudio-style per-frame intrinsics win over camera_angle_x
+            k[j] = kj.to(k.dtype)
     aabb = torch.tensor(meta["aabb"], dtype=torch.float32) if "aabb" in meta else None
     offset = torch.tensor(meta["offset"], dtype=torch.float32) if "offset" in meta else None
     scale = float(meta["scale"]) if "scale" in meta else None

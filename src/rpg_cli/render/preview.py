@@ -105,11 +105,11 @@ def _views(artifacts: Mapping[str, Artifact], params: Any):
         if img.alpha is not None:
             a = img.alpha[..., None].astype(np.float32) / 255.0
             rgb = np.round(rgb.astype(np.float32) * a + 255.0 * (1.0 - a)).astype(np.uint8)
-        caption = f"view {ids[i]}: result from its camera"
+        caption = "result from this camera"
         if i < len(quality):
             q = quality[i]
-            caption += f", IoU {q['iou']:.2f}" + ("" if q["used"] else " (dropped)")
-        out.append((rgb, masks[i].numpy(), Ks[i], w2cs[i].numpy(), f"view {ids[i]}: input {Path(f).name}", caption))
+            caption = f"result, IoU {q['iou']:.2f}" + ("" if q["used"] else " (dropped)")
+        out.append((rgb, masks[i].numpy(), Ks[i], w2cs[i].numpy(), f"view {ids[i]}: {Path(f).name}", caption))
     return out
 
 
@@ -138,7 +138,7 @@ def preview_image(artifacts: Mapping[str, Artifact], params: Any = None, size: i
         box = _square_box(mask)
         items.append([(cap_in, _crop(rgb, box, size)), (cap_out, render(_box_K(K, box, size), w2c, unlit))])
     Kn, novel = novel_cameras(v, size)
-    items.append([(f"novel view, yaw {yaw:g}°", render(Kn, w2c, soft)) for yaw, w2c in zip(NOVEL_YAWS_DEG, novel)])
+    items.append([(f"novel view (yaw {yaw:g}°)", render(Kn, w2c, soft)) for yaw, w2c in zip(NOVEL_YAWS_DEG, novel)])
 
     per_row = PAIRS_PER_ROW if len(items) > 1 else 1
     rows = math.ceil(len(items) / per_row)
@@ -155,6 +155,8 @@ def preview_image(artifacts: Mapping[str, Artifact], params: Any = None, size: i
         y0 = GAP + r * cell_h
         for j, (caption, tile) in enumerate(pair):
             x = x0 + j * cell_w
+            while len(caption) > 4 and draw.textlength(caption, font=font) > size - 4:
+                caption = caption[:-2].rstrip() + "…"  # keep each caption above its own tile
             draw.text((x + 2, y0 + 3), caption, fill=(40, 40, 40), font=font)
             canvas.paste(Image.fromarray(tile), (x, y0 + CAPTION))
     return np.asarray(canvas)

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from rpg_cli.cache import Artifact
+from rpg_cli.geometry.crop import box_affine
 from rpg_cli.stages.common import StageContext
 
 
@@ -24,8 +25,6 @@ def conditioning_params(p, ctx: StageContext) -> dict:
 def cond_intrinsics(seg: Artifact, rec: Artifact) -> torch.Tensor:
     """Intrinsics of each conditioner input image `[V, 3, 3]`, from the reconstruction's intrinsics of the
     reconstruction input image, through the two crop boxes (both in original pixels)."""
-    from rpg_cli.stages.reconstruct import box_affine
-
     K_rec = torch.as_tensor(np.asarray(rec["intrinsics"]), dtype=torch.float64)
     H, W = seg["recon_images"].shape[-2:]
     S = seg["cond_images"].shape[-1]

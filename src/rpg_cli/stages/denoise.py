@@ -26,7 +26,7 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
 
 
 def weights(p, ctx: StageContext) -> dict[str, str]:
-    return {"shape": ctx.identity("shape")}
+    return {"shape": ctx.identity("shape"), "shape_dtype": ctx.dtype("shape")}
 
 
 def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, Any]) -> StageOutput:

@@ -21,7 +21,7 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
 
 
 def weights(p, ctx: StageContext) -> dict[str, str]:
-    return {"shape": ctx.identity("shape")}
+    return {"shape": ctx.identity("shape"), "shape_dtype": ctx.dtype("shape")}
 
 
 def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, Any]) -> StageOutput:
@@ -30,8 +30,7 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
     sel = inputs["select"]
     surface = torch.from_numpy(np.asarray(sel["surface"], np.float32)).to(ctx.device)
     idx = torch.from_numpy(np.asarray(sel["query_idx"], np.int64)).to(ctx.device)
-    dtype = next(vae.parameters()).dtype
-    with torch.no_grad():
-        z = vae.encode(surface[None].to(dtype), queries=surface[idx][None].to(dtype), sample_posterior=False)
+    with torch.no_grad():  # points in float32 whatever the weights' dtype (the VAE casts after its Fourier features)
+        z = vae.encode(surface[None], queries=surface[idx][None], sample_posterior=False)
     z = (z[0].float() * float(model.scale_factor)).cpu()
     return StageOutput(arrays={"z_data": z.numpy().astype(np.float32)}, meta={"tokens": int(z.shape[0])})

@@ -34,11 +34,12 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
 
 
 def weights(p, ctx: StageContext) -> dict[str, str]:
-    return {"shape": ctx.identity("shape")}
+    return {"shape": ctx.identity("shape"), "shape_dtype": ctx.dtype("shape")}
 
 
 def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[str, Any]):
     """DiT-space latents `[T, C]` → (vertices [V, 3], faces [F, 3], decoder queries)."""
+    from rpg_cli.mesh.budget import decode_batch_size
     from rpg_cli.mesh.marching import decimate, extract_mesh, remove_floaters
     from rpg_cli.mesh.volume import decode_dense, decode_hierarchical
 
@@ -49,10 +50,15 @@ def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[s
         tokens = vae.decode((z_scaled / float(model.scale_factor)).to(ctx.device, dtype)[None])
     fn = vae.sdf_fn(tokens)
     R = int(params["octree_resolution"])
+    # chunks of the grid sized to the free GPU memory on CUDA (8000 points on the CPU): same values either way
+    cfg = vae.config
+    batch = decode_batch_size(ctx.device, cfg.width // cfg.geo_decoder_downsample_ratio,
+                              cfg.heads // cfg.geo_decoder_downsample_ratio, tokens.shape[1], tokens.element_size())
     if params["hierarchical"]:
-        vol = decode_hierarchical(fn, R, bounds=params["bounds"], level=params["level"], band=params.get("band", 0.95))
+        vol = decode_hierarchical(fn, R, bounds=params["bounds"], level=params["level"], band=params.get("band", 0.95),
+                                  batch_size=batch)
     else:
-        vol = decode_dense(fn, R, bounds=params["bounds"])
+        vol = decode_dense(fn, R, bounds=params["bounds"], batch_size=batch)
     v, f = extract_mesh(vol.grid, bounds=params["bounds"], level=params["level"])
     if not params["keep_floaters"]:
         v, f = remove_floaters(v, f, keep=FLOATER_FRACTION)

@@ -1,7 +1,10 @@
-"""Read what the stages need to know of a shape model from its `config.yaml`, without loading weights.
+"""Read what the stages need to know of the models from their config files, without loading weights.
 
 Cache keys must be computable for a fully cached rerun without loading any network, so the token
-count, channels, point count and image size come from the configuration file alone.
+count, channels, point count, image size and the dtype each checkpoint runs in come from the
+configuration files alone.
+
+Imports nothing of `stages/` at run time (`stages.common` uses it to resolve dtypes).
 """
 
 from __future__ import annotations
@@ -9,12 +12,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from rpg_cli.errors import WeightsError
-from rpg_cli.stages.common import SHAPE_SUBFOLDER, StageContext
+
+if TYPE_CHECKING:  # annotations only
+    from rpg_cli.stages.common import StageContext
+
+SHAPE_SUBFOLDER = "hunyuan3d-dit-v2-1"
+CPU_DTYPES = ("fp32", "bf16", "fp16")
 
 
 @dataclass(frozen=True)
@@ -31,10 +39,19 @@ class ShapeConfigSummary:
     """Recommended classifier-free guidance scale (Hunyuan3D-2.1: 5.0)."""
     decode_band: float = 0.95
     """|field| below which hierarchical decoding refines a cell (upstream 0.95, in the field's units)."""
+    cpu_dtype: str | None = None
+    """`rpg.cpu_dtype`: the dtype `--dtype auto` picks on a CPU that runs it natively (None: none recorded)."""
 
 
-def shape_config(ctx: StageContext) -> ShapeConfigSummary:
+def shape_config(ctx: "StageContext") -> ShapeConfigSummary:
     return read_shape_config(str(ctx.shape_folder))
+
+
+def latent_tokens(ctx: "StageContext") -> int:
+    """Latent tokens T of this run: `--tokens`, else the VAE's `num_latents` (the DiT has no positional
+    embedding, so any T runs; fewer is faster and coarser)."""
+    t = getattr(ctx.params, "tokens", None)
+    return int(t) if t else shape_config(ctx).num_latents
 
 
 @lru_cache(maxsize=8)
@@ -67,6 +84,7 @@ def read_shape_config(folder: str) -> ShapeConfigSummary:
             multiview=bool(rpg.get("multiview", False)),
             guidance=float(rpg.get("guidance", 5.0)),
             decode_band=float(rpg.get("decode_band", 0.95)),
+            cpu_dtype=_cpu_dtype(rpg.get("cpu_dtype"), path),
         )
     except (KeyError, TypeError, ValueError) as e:
         raise WeightsError(f"{path}: not a Hunyuan3D-2.1 config (missing {e})") from None
@@ -90,9 +108,11 @@ class ReconConfigSummary:
     max_views: int
     preprocess_mode: str
     points_from: str = "depth"
+    cpu_dtype: str | None = None
+    """`rpg.cpu_dtype` of `config.json` (see `ShapeConfigSummary.cpu_dtype`)."""
 
 
-def recon_config(ctx: StageContext) -> ReconConfigSummary:
+def recon_config(ctx: "StageContext") -> ReconConfigSummary:
     return read_recon_config(str(ctx.recon_folder), ctx.params.recon_kind)
 
 
@@ -121,6 +141,7 @@ def read_recon_config(folder: str, kind_override: str | None = None) -> ReconCon
         max_views=int(rpg.get("max_views") or 64),
         preprocess_mode=str(rpg.get("preprocess_mode") or "crop"),
         points_from=_points_from(rpg.get("points_from"), path),
+        cpu_dtype=_cpu_dtype(rpg.get("cpu_dtype"), path),
     )
 
 
@@ -129,3 +150,22 @@ def _points_from(value: Any, path: Path) -> str:
     if v not in ("depth", "point_head"):
         raise WeightsError(f"{path}: rpg.points_from must be depth or point_head, got {value!r}")
     return v
+
+
+def _cpu_dtype(value: Any, path: Path) -> str | None:
+    if value is None:
+        return None
+    v = str(value).strip().lower()
+    if v not in CPU_DTYPES:
+        raise WeightsError(f"{path}: rpg.cpu_dtype must be one of {', '.join(CPU_DTYPES)}, got {value!r}")
+    return v
+
+
+def resolved_dtype(ctx: "StageContext", which: str) -> str:
+    """The dtype ("fp32" | "bf16" | "fp16") the shape or recon checkpoint of this run runs in: `--dtype`
+    (`ctx.params.dtype`, default auto) resolved on `ctx.device` with the checkpoint's `rpg.cpu_dtype`
+    (`rpg_cli.models.precision.resolve_dtype`). InputError for a dtype the device cannot run."""
+    from rpg_cli.models.precision import resolve_dtype
+
+    recorded = shape_config(ctx).cpu_dtype if which == "shape" else recon_config(ctx).cpu_dtype
+    return resolve_dtype(getattr(ctx.params, "dtype", "auto"), ctx.device, recorded)

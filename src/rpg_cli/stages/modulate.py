@@ -15,7 +15,7 @@ from rpg_cli.cache import Artifact
 from rpg_cli.flow.mapping import map_confidence
 from rpg_cli.flow.noise_init import draw_noise, modulate
 from rpg_cli.stages.common import StageContext, StageOutput
-from rpg_cli.stages.model_configs import shape_config
+from rpg_cli.stages.model_configs import latent_tokens, shape_config
 
 
 def inputs(p) -> tuple[str, ...]:
@@ -24,7 +24,7 @@ def inputs(p) -> tuple[str, ...]:
 
 def params(p, ctx: StageContext) -> dict[str, Any]:
     cfg = shape_config(ctx)
-    own = {"init": p.init, "seed": p.seed, "num_latents": cfg.num_latents, "channels": cfg.embed_dim}
+    own = {"init": p.init, "seed": p.seed, "num_latents": latent_tokens(ctx), "channels": cfg.embed_dim}
     if p.init == "interp":
         own.update(mapping=p.mapping, c_min=p.c_min, scale=p.scale)
     return own

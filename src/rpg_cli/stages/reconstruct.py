@@ -25,6 +25,7 @@ import torch
 
 from rpg_cli.cache import Artifact, atomic_write_bytes, file_digest
 from rpg_cli.errors import InputError
+from rpg_cli.geometry.crop import box_affine
 from rpg_cli.stages.common import StageContext, StageOutput
 from rpg_cli.stages.model_configs import recon_config
 
@@ -64,16 +65,20 @@ def weights(p, ctx: StageContext) -> dict[str, str]:
         return w
     if not p.gt_points:
         w["recon"] = ctx.identity("recon")
+        w["recon_dtype"] = ctx.dtype("recon")
     if p.align == "anchor-icp" and not p.gt_points:
         w["shape"] = ctx.identity("shape")
+        w["shape_dtype"] = ctx.dtype("shape")
     return w
 
 
-def box_affine(box, out_w: int, out_h: int) -> torch.Tensor:
-    """3×3 map from original pixels to the output image of a crop box `[x0, y0, x1, y1]`."""
-    x0, y0, x1, y1 = (float(b) for b in box)
-    sx, sy = out_w / (x1 - x0), out_h / (y1 - y0)
-    return torch.tensor([[sx, 0.0, -x0 * sx], [0.0, sy, -y0 * sy], [0.0, 0.0, 1.0]], dtype=torch.float64)
+def original_intrinsics(K_recon, boxes, recon_size: tuple[int, int]) -> torch.Tensor:
+    """Intrinsics in the reconstruction input's pixels `K_recon [S, 3, 3]` -> the same cameras in the
+    pixels of the original image files `[S, 3, 3]`, through the crop boxes `[S, 4]` (original pixels)
+    and the input size `(H, W)`."""
+    H, W = (int(x) for x in recon_size)
+    K = torch.as_tensor(np.asarray(K_recon), dtype=torch.float64)
+    return torch.stack([torch.linalg.inv(box_affine(b, W, H)) @ K[i] for i, b in enumerate(np.asarray(boxes))])
 
 
 def _to44(w2c: torch.Tensor) -> torch.Tensor:
@@ -117,12 +122,11 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
     from rpg_cli.geometry.unproject import depth_to_world_points, select_points
     from rpg_cli.models.vggt.pose_enc import pose_encoding_to_extri_intri
 
-    model = ctx.recon_model()
     images = torch.from_numpy(np.asarray(seg["recon_images"], np.float32))
     masks = torch.from_numpy(np.asarray(seg["recon_masks"], bool))
     V, _, H, W = images.shape
-    with torch.no_grad():
-        out = model(images.to(ctx.device))
+    with torch.no_grad():  # no local name for the model: `--align anchor-icp` releases it before the DiT loads
+        out = ctx.recon_model()(images.to(ctx.device))
     pose = out["pose_enc"].float().cpu()
     # a degenerate field of view (≤ 0 or NaN from an untrained/poor model) would make every ray
     # undefined: clamp it to [5°, 150°] (the pose encoding's last two entries are FoV_h, FoV_w)
@@ -173,7 +177,7 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
             "world_points": world.numpy().astype(np.float32),
             "similarity": similarity.numpy(),
         },
-        meta={"kind": params["kind"], "points": int(pts.shape[0]), "canonical": "cube"},
+        meta={"kind": params["kind"], "points": int(pts.shape[0]), "canonical": "cube", "colors": "images"},
     )
 
 
@@ -247,18 +251,32 @@ def _run_gt_points(ctx: StageContext, seg: Artifact, params: Mapping[str, Any]) 
             "intrinsics": K.numpy(),
             "similarity": np.eye(4),
         },
-        meta={"kind": "gt-points", "points": int(keep.sum())},
+        meta={"kind": "gt-points", "points": int(keep.sum()), "colors": "none"},
     )
 
 
-def write_cameras_json(path: Path, rec: Artifact, params) -> None:
-    """The predicted cameras as a `transforms.json` in the dataset convention (Z-up world in
-    [-0.5, 0.5], Blender camera-to-world), so the dataset loader reads them back."""
+def write_cameras_json(path: Path, rec: Artifact, params, seg: Artifact | None = None) -> None:
+    """The run's cameras as a `transforms.json` in the dataset convention (Z-up world in [-0.5, 0.5],
+    Blender camera-to-world), so the dataset loader reads them back.
+
+    With the segment artifact `seg`, each frame's intrinsics are those of the user's original image
+    file, as nerfstudio writes them (`fl_x`, `fl_y`, `cx`, `cy`, `w`, `h`, pixels; `camera_angle_x`
+    follows from `fl_x` and `w`), so a point projects into the photo itself. Without it (no images)
+    they are those of the reconstruction input.
+    """
     from rpg_cli.geometry.cameras import DATASET_TO_CANONICAL
 
     w2c = torch.as_tensor(rec["w2c"], dtype=torch.float64)
     K = torch.as_tensor(rec["intrinsics"], dtype=torch.float64)
-    H, W = rec["depth"].shape[-2:] if "depth" in rec else (518, 518)
+    if seg is not None:
+        recon_hw = tuple(seg["recon_images"].shape[-2:])
+        K = original_intrinsics(K, seg["recon_boxes"], recon_hw)
+        sizes = [(int(h), int(w)) for h, w in np.asarray(seg["original_sizes"])]
+        note = "cameras of this rpg run; intrinsics in the pixels of the original images"
+    else:
+        hw = tuple(rec["depth"].shape[-2:]) if "depth" in rec else (518, 518)
+        sizes = [hw] * len(params.images)
+        note = "cameras of this rpg run; intrinsics for the reconstruction input"
     D = torch.as_tensor(DATASET_TO_CANONICAL, dtype=torch.float64)  # dataset world → canonical
     flip = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
     frames = []
@@ -268,9 +286,14 @@ def write_cameras_json(path: Path, rec: Artifact, params) -> None:
         s = torch.linalg.norm(w2c_world[:3, :3], dim=1).mean()
         w2c_world[:3, :] = w2c_world[:3, :] / s
         c2w_gl = torch.linalg.inv(w2c_world) @ flip
+        H, W = sizes[i]
         fov = 2 * float(torch.atan(W / (2 * K[i, 0, 0])))
-        frames.append({"file_path": Path(f).name, "camera_angle_x": fov, "transform_matrix": c2w_gl.tolist()})
-    doc = {"frames": frames, "aabb": [[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], "note": "predicted by rpg; intrinsics for the reconstruction input"}
+        frames.append({
+            "file_path": Path(f).name, "camera_angle_x": fov, "transform_matrix": c2w_gl.tolist(),
+            "fl_x": float(K[i, 0, 0]), "fl_y": float(K[i, 1, 1]), "cx": float(K[i, 0, 2]), "cy": float(K[i, 1, 2]),
+            "w": W, "h": H,
+        })
+    doc = {"frames": frames, "aabb": [[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], "note": note}
     atomic_write_bytes(Path(path), json.dumps(doc, indent=1).encode())
 
 
@@ -318,7 +341,8 @@ def _run_cloud(ctx: StageContext, seg: Artifact | None, params: Mapping[str, Any
     if seg is not None and p.gt_cameras:
         w2c, K = _gt_cameras(p, seg)
         arrays.update(w2c=w2c.numpy(), intrinsics=K.numpy())
-    return StageOutput(arrays=arrays, meta={"kind": "user-cloud", "points": int(pts.shape[0])})
+    meta = {"kind": "user-cloud", "points": int(pts.shape[0]), "colors": "file" if pc.colors is not None else "none"}
+    return StageOutput(arrays=arrays, meta=meta)
 
 
 def _load_conf(path: str, n: int) -> np.ndarray:

@@ -17,7 +17,7 @@ from rpg_cli.flow.noise_init import query_token_count
 from rpg_cli.geometry.fps import farthest_point_sample
 from rpg_cli.geometry.knn import knn_mean_confidence
 from rpg_cli.stages.common import StageContext, StageOutput
-from rpg_cli.stages.model_configs import shape_config
+from rpg_cli.stages.model_configs import latent_tokens, shape_config
 
 RESAMPLE_SEED = 0
 FPS_START = 0
@@ -32,7 +32,7 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
     return {
         "pc_size": cfg.pc_size,
         "point_feats": cfg.point_feats,
-        "query_tokens": query_token_count(p.init, cfg.num_latents, p.query_tokens),
+        "query_tokens": query_token_count(p.init, latent_tokens(ctx), p.query_tokens),
         "knn": p.knn,
         "resample_seed": RESAMPLE_SEED,
         "fps_start": FPS_START,

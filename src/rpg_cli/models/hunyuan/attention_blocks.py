@@ -231,10 +231,10 @@ class PointCrossAttentionEncoder(nn.Module):
 
     def embed(self, rows: Tensor) -> Tensor:
         """`rows [B, N, 3 + point_feats]` (xyz, feats) -> tokens `[B, N, width]`."""
-        feats = [self.fourier_embedder(rows[..., :3])]
+        feats = [self.fourier_embedder(rows[..., :3])]  # in the rows' dtype: pass float32 coordinates
         if self.point_feats:
             feats.append(rows[..., 3:3 + self.point_feats])
-        return self.input_proj(torch.cat(feats, dim=-1))
+        return self.input_proj(torch.cat(feats, dim=-1).to(self.input_proj.weight.dtype))
 
     def forward(self, query_rows: Tensor, data_rows: Tensor,
                 debug: dict[str, Tensor] | None = None) -> Tensor:

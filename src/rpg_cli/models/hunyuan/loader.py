@@ -10,8 +10,10 @@ Layout (reference §6), the same for the released weights and for rpg-tiny::
                             or model.fp16.ckpt       checkpoint carries no vae.* part)
 
 Every problem with the files raises `WeightsError` naming the file and the expected layout. Checkpoints
-are read with `torch.load(weights_only=True)`. Modules come back in eval mode, fp32 on CPU (fp16/bf16
-only on CUDA, on request).
+are read tensor by tensor (`rpg_cli.models.streaming`: safetensors through `safe_open`, torch files with
+`torch.load(mmap=True, weights_only=True)`) into modules built on the meta device, each tensor straight
+into its dtype: float32 by default, or bfloat16 / float16 with the float32 parts listed in
+`rpg_cli.models.precision`. Modules come back in eval mode without gradients.
 """
 
 from __future__ import annotations
@@ -20,7 +22,6 @@ import copy
 import hashlib
 import math
 import os
-import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Optional, Union
@@ -32,7 +33,9 @@ from torch import nn
 from rpg_cli.errors import InputError, WeightsError
 from rpg_cli.models.hunyuan.conditioner import MultiViewConditioner
 from rpg_cli.models.hunyuan.dinov2 import canonical_dinov2_keys
-from rpg_cli.models.hunyuan.dit import ShapeDiT
+from rpg_cli.models.hunyuan.dit import MoEGate, ShapeDiT
+from rpg_cli.models.precision import NAMES, apply_precision, state_dtypes, torch_dtype
+from rpg_cli.models.streaming import CHUNK_BYTES, read_index, stream_tensors
 
 DIT_SUBFOLDER = "hunyuan3d-dit-v2-1"
 VAE_SUBFOLDER = "hunyuan3d-vae-v2-1"
@@ -123,6 +126,8 @@ class ShapeModel:
     folder: Path
     files: tuple[Path, ...] = ()
     rpg: dict[str, Any] = field(default_factory=dict)
+    dtype: str = "fp32"
+    """"fp32" | "bf16" | "fp16": the dtype the weights are held in (norms and the MoE router: fp32)."""
     _weights_id: Optional[str] = field(default=None, repr=False)
 
     @property
@@ -198,8 +203,8 @@ def _dino_kwargs(cfg: Mapping[str, Any], path: Path) -> tuple[dict[str, Any], bo
     return dino, bool(kw.get("use_cls_token", True))
 
 
-def _split_flat(flat: Mapping[str, torch.Tensor], path: Path) -> dict[str, dict[str, torch.Tensor]]:
-    parts: dict[str, dict[str, torch.Tensor]] = {p: {} for p in PARTS}
+def _split_flat(flat: Mapping[str, Any], path: Path) -> dict[str, dict[str, Any]]:
+    parts: dict[str, dict[str, Any]] = {p: {} for p in PARTS}
     bad = []
     for key, value in flat.items():
         head, _, rest = key.partition(".")
@@ -212,54 +217,28 @@ def _split_flat(flat: Mapping[str, torch.Tensor], path: Path) -> dict[str, dict[
     return parts
 
 
-def _torch_load(path: Path, mmap: bool = False) -> Any:
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, OSError) as e:
-        if mmap:
-            return _torch_load(path, mmap=False)
-        raise WeightsError(f"{path}: cannot be read as a weights-only state dict ({type(e).__name__}); {LAYOUT}") from None
-
-
-def read_checkpoint(path: Path, flat_vae: bool = False, lazy: bool = False) -> dict[str, dict[str, torch.Tensor]]:
+def read_checkpoint(path: Path, flat_vae: bool = False, lazy: bool = False) -> dict[str, dict[str, Any]]:
     """Checkpoint file -> {"model", "vae", "conditioner"} flat state dicts (`flat_vae`: the file is a bare
-    VAE state dict, returned as the "vae" part). `lazy`: safetensors headers only (shapes and dtypes, no data);
-    torch `.ckpt` files are always memory-mapped when they are zip archives."""
-    if not path.is_file():
-        raise WeightsError(f"{path}: file not found")
-    if path.suffix == ".safetensors":
-        from safetensors import SafetensorError, safe_open
-
-        try:
-            with safe_open(str(path), framework="pt") as f:
-                if lazy:
-                    flat = {k: _TensorInfo(tuple(f.get_slice(k).get_shape()), f.get_slice(k).get_dtype())
-                            for k in f.keys()}
-                else:
-                    flat = {k: f.get_tensor(k) for k in f.keys()}
-        except (SafetensorError, OSError, ValueError) as e:
-            raise WeightsError(f"{path}: not a valid safetensors file ({' '.join(str(e).split())})") from None
-        return {"model": {}, "vae": flat, "conditioner": {}} if flat_vae else _split_flat(flat, path)
-    obj = _torch_load(path, mmap=True)  # memory-mapped where the file format allows (zip .ckpt)
-    if not isinstance(obj, dict):
-        raise WeightsError(f"{path}: holds a {type(obj).__name__}, not a state dict; {LAYOUT}")
+    VAE state dict, returned as the "vae" part). `lazy`: `TensorMeta` (shape, dtype) entries, no tensor
+    data read; otherwise the tensors in their stored dtype, read one chunk at a time (`streaming`)."""
+    index = read_index(path, LAYOUT)
     if flat_vae:
-        _check_tensors(obj, path)
-        return {"model": {}, "vae": dict(obj), "conditioner": {}}
-    if set(obj) <= set(PARTS) and all(isinstance(v, dict) for v in obj.values()):
-        parts = {p: dict(obj.get(p, {})) for p in PARTS}
+        parts = {"model": {}, "vae": dict(index), "conditioner": {}}
     else:
-        _check_tensors(obj, path)
-        parts = _split_flat(obj, path)
-    for p in PARTS:
-        _check_tensors(parts[p], path, p + ".")
-    return parts
+        parts = _split_flat(index, path)
+    if lazy:
+        return parts
+    keys = {_file_key(p, k, flat_vae): (p, k) for p in PARTS for k in parts[p]}
+    tensors = stream_tensors(path, {fk: index[fk].dtype for fk in keys}, hint=LAYOUT)
+    out: dict[str, dict[str, Any]] = {p: {} for p in PARTS}
+    for fk, (p, k) in keys.items():
+        out[p][k] = tensors.pop(fk)
+    return out
 
 
-def _check_tensors(sd: Mapping[str, Any], path: Path, prefix: str = "") -> None:
-    for k, v in sd.items():
-        if not isinstance(k, str) or not isinstance(v, torch.Tensor):
-            raise WeightsError(f"{path}: entry {prefix}{k!s} is a {type(v).__name__}, not a tensor; {LAYOUT}")
+def _file_key(part: str, key: str, flat_vae: bool = False) -> str:
+    """The flat name of a part's tensor in its file (`model.x` / bare `x` in a VAE-only file)."""
+    return key if flat_vae else f"{part}.{key}"
 
 
 def _names(keys: Iterable[str], limit: int = 6) -> str:
@@ -268,20 +247,11 @@ def _names(keys: Iterable[str], limit: int = 6) -> str:
     return ", ".join(keys[:limit]) + more
 
 
-@dataclass(frozen=True)
-class _TensorInfo:
-    """Shape and safetensors dtype code of a tensor that was not read."""
-
-    shape: tuple[int, ...]
-    dtype: str
-
-
 def _shape_dtype(t: Any) -> tuple[tuple[int, ...], str]:
-    """Shape and dtype name of a tensor or a `_TensorInfo`."""
-    if isinstance(t, torch.Tensor):
-        return tuple(t.shape), str(t.dtype).replace("torch.", "")
-    dt = {"F16": "float16", "BF16": "bfloat16", "F32": "float32", "F64": "float64"}.get(t.dtype, t.dtype)
-    return tuple(t.shape), str(dt).lower()
+    """Shape and dtype name ("float16", ...) of a tensor or a `TensorMeta`."""
+    dtype = t.dtype
+    name = str(dtype).replace("torch.", "") if isinstance(dtype, torch.dtype) else str(dtype).lower()
+    return tuple(t.shape), name
 
 
 _FLOAT_DTYPES = {"float16", "bfloat16", "float32", "float64"}
@@ -327,7 +297,8 @@ def build_modules(
     config: Mapping[str, Any], multiview: bool, device: Union[str, torch.device] = "cpu", with_vae: bool = True,
     config_path: Path = Path("config.yaml"),
 ) -> tuple[ShapeDiT, MultiViewConditioner, Optional[nn.Module]]:
-    """Construct (dit, conditioner, vae) from a config dict; `device="meta"` allocates nothing."""
+    """Construct (dit, conditioner, vae) from a config dict; `device="meta"` allocates nothing (the
+    VAE's Fourier frequencies are then rebuilt by `rebuild_buffers` once it is loaded)."""
     dit_params = _params(config, "model", config_path)
     dino, use_cls = _dino_kwargs(config, config_path)
     with torch.device(device):
@@ -341,6 +312,20 @@ def build_modules(
     return dit, cond, vae
 
 
+def rebuild_buffers(vae: nn.Module, device: Union[str, torch.device] = "cpu") -> None:
+    """Recreate the VAE's non-persistent Fourier frequencies (float32) after a meta-device build."""
+    from rpg_cli.models.hunyuan.attention_blocks import FourierEmbedder
+
+    fe = vae.fourier_embedder  # one instance, shared by the encoder and the geometry decoder
+    fresh = FourierEmbedder(num_freqs=vae.config.num_freqs, include_pi=vae.config.include_pi)
+    fe.register_buffer("frequencies", fresh.frequencies.to(device), persistent=False)
+
+
+def keep_fp32(name: str, module: nn.Module) -> bool:
+    """The shape stack's float32 subtrees in bf16/fp16 (besides norms): the DiT's MoE router."""
+    return isinstance(module, MoEGate)
+
+
 def _resolve(folder: Union[str, os.PathLike]) -> tuple[Path, Path, Path, dict[str, Any]]:
     folder = Path(folder)
     if not folder.is_dir():
@@ -350,10 +335,21 @@ def _resolve(folder: Union[str, os.PathLike]) -> tuple[Path, Path, Path, dict[st
     return folder, sub, cfg_path, read_config(cfg_path)
 
 
-def _vae_source(folder: Path, sub: Path, parts: dict, config: dict, lazy: bool) -> tuple[dict, dict, list[Path]]:
-    """(vae state dict, vae params, extra files) — from the DiT checkpoint, else the VAE subfolder."""
+@dataclass
+class _VaeSource:
+    index: dict[str, Any]
+    """module key -> TensorMeta"""
+    params: dict[str, Any]
+    path: Path
+    flat: bool
+    """the file is a bare VAE state dict (the `hunyuan3d-vae-v2-1/` folder)"""
+    extra_files: list[Path]
+
+
+def _vae_source(folder: Path, sub: Path, parts: dict, config: dict, ckpt_path: Path) -> _VaeSource:
+    """Where the VAE comes from: the DiT checkpoint's `vae.*` part, else the VAE subfolder."""
     if parts["vae"]:
-        return parts["vae"], _params(config, "vae", sub / "config.yaml"), []
+        return _VaeSource(parts["vae"], _params(config, "vae", sub / "config.yaml"), ckpt_path, False, [])
     vdir = (sub.parent if sub != folder else folder) / VAE_SUBFOLDER
     if not vdir.is_dir():
         raise WeightsError(f"{sub}: checkpoint has no vae.* weights and there is no {VAE_SUBFOLDER}/ folder; {LAYOUT}")
@@ -361,7 +357,8 @@ def _vae_source(folder: Path, sub: Path, parts: dict, config: dict, lazy: bool) 
     vcfg = read_config(vcfg_path)
     params = vcfg["params"] if isinstance(vcfg.get("params"), Mapping) else _params(vcfg, "vae", vcfg_path)
     ckpt = _find_checkpoint(vdir)
-    return read_checkpoint(ckpt, flat_vae=True, lazy=lazy)["vae"], dict(params), [vcfg_path, ckpt]
+    index = read_checkpoint(ckpt, flat_vae=True, lazy=True)["vae"]
+    return _VaeSource(index, dict(params), ckpt, True, [vcfg_path, ckpt])
 
 
 def _max_views(rpg: Mapping[str, Any], multiview: bool, path: Path) -> int:
@@ -373,57 +370,83 @@ def _max_views(rpg: Mapping[str, Any], multiview: bool, path: Path) -> int:
     return mv
 
 
+def _dino_renames(index: Mapping[str, Any]) -> dict[str, str]:
+    """{module key: key in the file} for the conditioner (transformers 5.x DINO names -> 4.x)."""
+    renamed = canonical_dinov2_keys({k: k for k in index})
+    return {new: old for new, old in renamed.items()}
+
+
 def from_pretrained(
     folder: Union[str, os.PathLike] = DEFAULT_WEIGHTS,
     device: Union[str, torch.device] = "cpu",
-    dtype: Optional[torch.dtype] = None,
+    dtype: Union[torch.dtype, str, None] = None,
     load_vae: bool = True,
+    chunk_bytes: int = CHUNK_BYTES,
 ) -> ShapeModel:
     """Load the shape stack from an official-layout folder (the root or `hunyuan3d-dit-v2-1/` itself).
 
-    Strict: any missing/unexpected key, wrong shape or non-float tensor raises `WeightsError`.
-    `dtype`: float32 (default); float16 / bfloat16 only with a CUDA `device`.
+    Strict: any missing/unexpected key, wrong shape or non-float tensor raises `WeightsError` before a
+    tensor is read. `dtype`: float32 (default), bfloat16 or float16 (or "fp32" / "bf16" / "fp16"), on
+    any device; what stays in float32 is listed in `rpg_cli.models.precision` (here: norms and the MoE
+    router). The modules are built on the meta device and each tensor is read straight into its dtype
+    and device (`streaming.stream_tensors`, at most `chunk_bytes` of the file open at a time).
     """
     device = torch.device(device)
-    dtype = dtype or torch.float32
-    if dtype not in (torch.float32, torch.float16, torch.bfloat16):
-        raise InputError(f"dtype: {dtype} is not supported (float32, float16, bfloat16)")
-    if dtype != torch.float32 and device.type != "cuda":
-        raise InputError(f"dtype: {dtype} needs a CUDA device; CPU runs in float32")
+    dt = torch_dtype(dtype)
     folder, sub, cfg_path, config = _resolve(folder)
     ckpt_path = _find_checkpoint(sub)
-    parts = read_checkpoint(ckpt_path)
-    parts["conditioner"] = canonical_dinov2_keys(parts["conditioner"])
+    parts = read_checkpoint(ckpt_path, lazy=True)
+    renames = _dino_renames(parts["conditioner"])
+    parts["conditioner"] = {new: parts["conditioner"][old] for new, old in renames.items()}
     multiview = "ray_proj.weight" in parts["conditioner"]
     files = [cfg_path, ckpt_path]
-    vae_sd, vae_params = {}, {}
+    vae_src = None
     if load_vae:
-        vae_sd, vae_params, extra = _vae_source(folder, sub, parts, config, lazy=False)
-        files += extra
+        vae_src = _vae_source(folder, sub, parts, config, ckpt_path)
+        files += vae_src.extra_files
         config = copy.deepcopy(config)
-        config["vae"] = {**config.get("vae", {}), "params": vae_params}
-    dit, cond, _ = build_modules(config, multiview, device="meta", with_vae=False, config_path=cfg_path)
-    for name, module, sd in (("model", dit, parts["model"]), ("conditioner", cond, parts["conditioner"])):
-        _raise_on(compare_state_dict(module.state_dict(), sd), ckpt_path, name)
-        module.load_state_dict(sd, strict=True, assign=True)
-    vae = None
-    if load_vae:
-        vae = _vae_class()(**vae_params)
-        _raise_on(compare_state_dict(vae.state_dict(), vae_sd), files[-1] if len(files) > 2 else ckpt_path, "vae")
-        vae.load_state_dict(vae_sd, strict=True)
+        config["vae"] = {**config.get("vae", {}), "params": vae_src.params}
+    dit, cond, vae = build_modules(config, multiview, device="meta", with_vae=load_vae, config_path=cfg_path)
+    _raise_on(compare_state_dict(dit.state_dict(), parts["model"]), ckpt_path, "model")
+    _raise_on(compare_state_dict(cond.state_dict(), parts["conditioner"]), ckpt_path, "conditioner")
+    if vae is not None:
+        _raise_on(compare_state_dict(vae.state_dict(), vae_src.index), vae_src.path, "vae")
+    # what to read from which file, in which dtype: {file: {file key: (module, module key, dtype)}}
+    reads: dict[Path, dict[str, tuple[nn.Module, str, torch.dtype]]] = {}
+    for module, part, keymap, path, flat in (
+        (dit, "model", None, ckpt_path, False),
+        (cond, "conditioner", renames, ckpt_path, False),
+        (vae, "vae", None, vae_src.path if vae_src else ckpt_path, vae_src.flat if vae_src else False),
+    ):
+        if module is None:
+            continue
+        for key, kdt in state_dtypes(module, dt, keep_fp32).items():
+            stored = keymap[key] if keymap else key
+            reads.setdefault(path, {})[_file_key(part, stored, flat)] = (module, key, kdt)
+    del parts
+    states: dict[int, dict[str, torch.Tensor]] = {}
+    for path, wanted in reads.items():
+        tensors = stream_tensors(path, {fk: w[2] for fk, w in wanted.items()}, device=device,
+                                 chunk_bytes=chunk_bytes, hint=LAYOUT)
+        for fk, (module, key, _) in wanted.items():
+            states.setdefault(id(module), {})[key] = tensors.pop(fk)
     for m in (dit, cond, vae):
         if m is None:
             continue
+        m.load_state_dict(states.pop(id(m)), strict=True, assign=True)
+        if m is vae:
+            rebuild_buffers(vae, device)
         if any(t.is_meta for t in list(m.parameters()) + list(m.buffers())):  # pragma: no cover - defensive
             raise WeightsError(f"{ckpt_path}: some tensors were not loaded; {LAYOUT}")
-        m.to(device=device, dtype=dtype).eval().requires_grad_(False)
+        apply_precision(m, dt, keep_fp32)
+        m.eval().requires_grad_(False)
     rpg = dict(config.get("rpg") or {})
-    scale = float(getattr(vae, "scale_factor", vae_params.get("scale_factor", 1.0)) if load_vae
+    scale = float(getattr(vae, "scale_factor", 1.0) if vae is not None
                   else _params(config, "vae", cfg_path).get("scale_factor", 1.0))
     return ShapeModel(
         dit=dit, conditioner=cond, vae=vae, config=config, scale_factor=scale,
         max_views=_max_views(rpg, multiview, cfg_path), multiview=multiview, folder=folder,
-        files=tuple(files), rpg=rpg,
+        files=tuple(files), rpg=rpg, dtype=NAMES[dt],
     )
 
 
@@ -439,12 +462,13 @@ def inspect_pretrained(folder: Union[str, os.PathLike] = DEFAULT_WEIGHTS) -> dic
     parts = read_checkpoint(ckpt_path, lazy=True)
     parts["conditioner"] = canonical_dinov2_keys(parts["conditioner"])
     multiview = "ray_proj.weight" in parts["conditioner"]
-    vae_sd, vae_params, _ = _vae_source(folder, sub, parts, config, lazy=True)
+    vae_src = _vae_source(folder, sub, parts, config, ckpt_path)
     config = copy.deepcopy(config)
-    config["vae"] = {**config.get("vae", {}), "params": vae_params}
+    config["vae"] = {**config.get("vae", {}), "params": vae_src.params}
     dit, cond, vae = build_modules(config, multiview, device="meta", config_path=cfg_path)
     out_parts = {}
-    for name, module, sd in (("vae", vae, vae_sd), ("dit", dit, parts["model"]), ("conditioner", cond, parts["conditioner"])):
+    for name, module, sd in (("vae", vae, vae_src.index), ("dit", dit, parts["model"]),
+                             ("conditioner", cond, parts["conditioner"])):
         rep = compare_state_dict(module.state_dict(), sd)
         out_parts[name] = {
             "params": int(sum(math.prod(_shape_dtype(t)[0]) for t in sd.values())),
@@ -458,7 +482,7 @@ def inspect_pretrained(folder: Union[str, os.PathLike] = DEFAULT_WEIGHTS) -> dic
         "checkpoint": str(ckpt_path),
         "multiview": multiview,
         "max_views": _max_views(rpg, multiview, cfg_path),
-        "scale_factor": float(vae_params.get("scale_factor", 1.0)),
+        "scale_factor": float(vae_src.params.get("scale_factor", 1.0)),
         "rpg": rpg,
         "parts": out_parts,
         "ok": not any(any(p[k] for k in ("missing", "unexpected", "mismatched")) for p in out_parts.values()),

@@ -272,12 +272,13 @@ class ShapeVAE(nn.Module):
         """Geometry decoder. `xyz [B, M, 3]`, `tokens [B, T, width]` -> logits `[B, M]`, positive inside.
 
         The token keys/values are computed once; the points go through in chunks of `chunk_size`
-        (None: all at once). Chunking is exact, points never interact. `xyz` is cast to the token dtype.
+        (None: all at once). Chunking is exact, points never interact. `xyz` enters the Fourier features
+        in float32 (then the features are cast to the weights' dtype).
         """
         check_shape(tokens, f"[B, T, {self.config.width}]", "tokens")
         check_shape(xyz, f"[{tokens.shape[0]}, M, 3]", "xyz")
         kv = self.geo_decoder.keys_values(tokens)
-        xyz = xyz.to(tokens.dtype)
+        xyz = xyz.float()
         step = xyz.shape[1] if chunk_size is None else max(int(chunk_size), 1)
         outs = [self.geo_decoder(xyz[:, s:s + step], kv=kv)[..., 0] for s in range(0, xyz.shape[1], step)]
         return torch.cat(outs, dim=1) if outs else xyz.new_zeros(xyz.shape[:2])
@@ -285,7 +286,9 @@ class ShapeVAE(nn.Module):
     def sdf_fn(self, tokens: Tensor) -> Callable[[Tensor], Tensor]:
         """Bind one token set for `rpg_cli.mesh.volume`: `tokens [1, T, W]` or `[T, W]` -> `f(xyz [M, 3]) -> [M]`.
 
-        The returned callable runs without gradients, computes the keys/values once, returns float32.
+        The returned callable runs without gradients, computes the keys/values once, takes the points in
+        float32 whatever the weights' dtype (Fourier features of bf16 coordinates would be far off) and
+        returns float32.
         """
         if tokens.dim() == 2:
             tokens = tokens[None]
@@ -295,7 +298,7 @@ class ShapeVAE(nn.Module):
 
         def fn(xyz: Tensor) -> Tensor:
             with torch.no_grad():
-                q = xyz.to(device=tokens.device, dtype=tokens.dtype)[None]
+                q = xyz.to(device=tokens.device, dtype=torch.float32)[None]
                 return self.geo_decoder(q, kv=kv)[0, :, 0].float()
 
         return fn

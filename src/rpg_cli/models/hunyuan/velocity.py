@@ -61,7 +61,7 @@ class GuidedVelocity:
             out = self.dit(torch.cat([xb, xb]), torch.cat([tt, tt]), torch.cat([ctx, torch.zeros_like(ctx)]))
             self.nfe += 1
             self.rows += 2 * b
-            v_c, v_u = out[:b], out[b:]
+            v_c, v_u = out[:b].float(), out[b:].float()  # the guidance combination in float32
             v = v_u + self.guidance * (v_c - v_u)
         v = v.to(x.dtype)
         return v[0] if squeeze else v

@@ -116,7 +116,8 @@ class Aggregator(nn.Module):
         b, s, c_in, h, w = images.shape
         if c_in != 3:
             raise ValueError(f"Expected 3 input channels, got {c_in}")
-        images = (images - self._resnet_mean) / self._resnet_std
+        # normalised in float32, then in the weights' dtype (bf16 / fp16 models)
+        images = ((images.float() - self._resnet_mean) / self._resnet_std).to(self.camera_token.dtype)
         patch_tokens = self.embed_patches(images.reshape(b * s, c_in, h, w))
         _, n_patch, c = patch_tokens.shape
         camera = slice_expand_and_flatten(self.camera_token, b, s)

@@ -32,6 +32,8 @@ import torch
 from torch import nn
 
 from rpg_cli.errors import InputError, WeightsError
+from rpg_cli.models.precision import apply_precision, state_dtypes, torch_dtype
+from rpg_cli.models.streaming import CHUNK_BYTES, read_index, stream_tensors
 from rpg_cli.models.vggt.aggregator import Aggregator
 from rpg_cli.models.vggt.heads.camera_head import CameraHead
 from rpg_cli.models.vggt.heads.dpt_head import DPTHead
@@ -180,8 +182,8 @@ class VGGT(nn.Module):
 
     @classmethod
     def from_pretrained(cls, folder: str | Path, kind: str | None = None,
-                        device: str | torch.device = "cpu") -> "VGGT":
-        return from_pretrained(folder, kind=kind, device=device)
+                        device: str | torch.device = "cpu", dtype: torch.dtype | str | None = None) -> "VGGT":
+        return from_pretrained(folder, kind=kind, device=device, dtype=dtype)
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 24) -> str:
@@ -221,29 +223,34 @@ def find_weight_file(folder: str | Path) -> Path:
     raise WeightsError(f"{folder / WEIGHT_FILES[0]}: missing (nor {WEIGHT_FILES[1]}); {_LAYOUT_HINT}")
 
 
+def _file_names(path: Path) -> dict[str, Any]:
+    """{model key: TensorMeta} of a weights file without reading tensor data; `track_head.*` dropped
+    and a torch file's `{"model": state_dict}` wrapper removed (keys then read `model.<key>`)."""
+    index = read_index(path, _LAYOUT_HINT)
+    wrapped = bool(index) and all(k.startswith("model.") for k in index)
+    out = {}
+    for name, meta in index.items():
+        key = name[len("model."):] if wrapped else name
+        if not key.startswith("track_head."):
+            out[key] = (name, meta)
+    return out
+
+
 def load_state_dict_file(path: Path) -> dict[str, torch.Tensor]:
-    """Tensors of `model.safetensors` or `model.pt` (torch.load weights_only=True); `track_head.*` dropped."""
-    try:
-        if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
-            sd = load_file(str(path))
-        else:
-            sd = torch.load(str(path), map_location="cpu", weights_only=True, mmap=True)
-            if isinstance(sd, dict) and "model" in sd and isinstance(sd["model"], dict):
-                sd = sd["model"]
-    except Exception as exc:  # corrupt file, pickle refused, ...
-        raise WeightsError(f"{path}: cannot be read as a checkpoint ({type(exc).__name__}: {exc}); "
-                           f"{_LAYOUT_HINT}") from None
-    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
-        raise WeightsError(f"{path}: not a plain state dict of tensors; {_LAYOUT_HINT}")
-    return {k: v for k, v in sd.items() if not k.startswith("track_head.")}
+    """Tensors of `model.safetensors` or `model.pt` in their stored dtype (read tensor by tensor,
+    `track_head.*` skipped)."""
+    names = _file_names(path)
+    tensors = stream_tensors(path, {n: m.dtype for n, m in names.values()}, hint=_LAYOUT_HINT)
+    return {key: tensors.pop(n) for key, (n, _) in names.items()}
 
 
-def _check_layout(path: Path, sd: dict[str, torch.Tensor], expected: dict[str, torch.Size]) -> None:
+def _check_layout(path: Path, sd: dict[str, Any], expected: dict[str, torch.Size]) -> None:
     missing = sorted(set(expected) - set(sd))
     unexpected = sorted(set(sd) - set(expected))
     wrong = sorted(k for k in set(sd) & set(expected) if tuple(sd[k].shape) != tuple(expected[k]))
-    if not (missing or unexpected or wrong):
+    notfloat = sorted(k for k in set(sd) & set(expected)
+                      if not (isinstance(sd[k].dtype, torch.dtype) and sd[k].dtype.is_floating_point))
+    if not (missing or unexpected or wrong or notfloat):
         return
     parts = []
     if missing:
@@ -253,35 +260,57 @@ def _check_layout(path: Path, sd: dict[str, torch.Tensor], expected: dict[str, t
     if wrong:
         k = wrong[0]
         parts.append(f"{len(wrong)} with wrong shapes (e.g. {k}: {list(sd[k].shape)}, expected {list(expected[k])})")
+    if notfloat:
+        k = notfloat[0]
+        parts.append(f"{len(notfloat)} not floating point (e.g. {k}: {sd[k].dtype})")
     raise WeightsError(f"{path}: tensors do not match the model config: {'; '.join(parts)}; {_LAYOUT_HINT}")
 
 
-def from_pretrained(folder: str | Path, kind: str | None = None, device: str | torch.device = "cpu") -> VGGT:
+HEADS_FP32 = ("camera_head", "depth_head", "point_head")
+"""Run in float32 whatever the dtype (upstream VGGT runs its heads with autocast off)."""
+
+
+def keep_fp32(name: str, module: nn.Module) -> bool:
+    """VGGT's float32 subtrees in bf16/fp16 (besides norms): the camera, depth and point heads."""
+    return name in HEADS_FP32
+
+
+def from_pretrained(folder: str | Path, kind: str | None = None, device: str | torch.device = "cpu",
+                    dtype: torch.dtype | str | None = None, chunk_bytes: int = CHUNK_BYTES) -> VGGT:
     """Load a VGGT / CA-VGGT weights folder (`model.safetensors` or `model.pt` + optional `config.json`).
 
     `kind` ("vggt" or "ca-vggt") overrides the config's `rpg.kind` (default "vggt"); it only changes the
     declared output frame, not the architecture. Missing files and key/shape mismatches raise
-    `WeightsError` naming the file.
-    The model is returned in eval mode on `device`, float32.
+    `WeightsError` naming the file, before any tensor is read.
+    `dtype`: float32 (default), bfloat16 or float16 (or "fp32" / "bf16" / "fp16"): the aggregator's
+    weights in that dtype, norms and the camera / depth / point heads in float32 (`HEADS_FP32`; see
+    `rpg_cli.models.precision`). The model is built on the meta device and each tensor is read straight
+    into its dtype and device (`streaming.stream_tensors`). Returned in eval mode without gradients.
     """
     cfg = read_config(folder)
     if kind is not None and kind not in KINDS:
         raise WeightsError(f"kind: must be one of {KINDS}, got {kind!r}")
     if kind is not None:
         cfg = {**cfg, "rpg": {**(cfg.get("rpg") or {}), "kind": kind}}
+    dt = torch_dtype(dtype)
     path = find_weight_file(folder)
     try:
         with torch.device("meta"):
             model = VGGT.from_config(cfg)
     except (TypeError, ValueError) as exc:
         raise WeightsError(f"{Path(folder) / 'config.json'}: invalid model config ({exc})") from None
-    sd = load_state_dict_file(path)
-    _check_layout(path, sd, {k: v.shape for k, v in model.state_dict().items()})
-    sd = {k: v.to(device=device, dtype=torch.float32) for k, v in sd.items()}
+    names = _file_names(path)
+    _check_layout(path, {k: m for k, (_, m) in names.items()}, {k: v.shape for k, v in model.state_dict().items()})
+    plan = state_dtypes(model, dt, keep_fp32)
+    tensors = stream_tensors(path, {names[k][0]: plan[k] for k in plan}, device=device, chunk_bytes=chunk_bytes,
+                             hint=_LAYOUT_HINT)
+    sd = {k: tensors.pop(names[k][0]) for k in plan}
     model.load_state_dict(sd, strict=True, assign=True)
+    del sd
     model.aggregator.reset_buffers(device=device)
+    apply_precision(model, dt, keep_fp32)
     model.weights_path = path
-    return model.eval()
+    return model.eval().requires_grad_(False)
 
 
 def save_pretrained(model: VGGT, folder: str | Path, config: dict | None = None, fmt: str = "safetensors") -> Path:

@@ -37,7 +37,8 @@ class RotaryPositionEmbedding2D(nn.Module):
 
     def _tables(self, dim: int, length: int, device: torch.device, dtype: torch.dtype):
         inv_freq = 1.0 / (self.base_frequency ** (torch.arange(0, dim, 2, device=device).float() / dim))
-        angles = torch.outer(torch.arange(length, device=device, dtype=inv_freq.dtype), inv_freq).to(dtype)
+        # angles, cos and sin in float32; only the tables are cast (bf16 angles would be off by ~0.1 rad)
+        angles = torch.outer(torch.arange(length, device=device, dtype=inv_freq.dtype), inv_freq)
         angles = torch.cat((angles, angles), dim=-1)
         return angles.cos().to(dtype), angles.sin().to(dtype)
 

@@ -80,6 +80,7 @@ image_processor:
     size: 112
     border_ratio: 0.15
 rpg:
+  cpu_dtype: bf16  # --dtype auto on a native-bf16 CPU (tools/bench_dtype.py: same CD/F as fp32, decoding 1.35x faster)
   guidance: 1.0  # recommended CFG scale for rpg-tiny (tools/bench_guidance.py: w = 1 beats 2 and 5)
   decode_band: 0.5  # field = clamp(10 sdf): refine cells with |sdf| < 0.05 (hierarchical decoding)
   multiview: true
