@@ -8,7 +8,8 @@ GT cameras are mapped into), so a vertex is held to the colour the cameras put t
 - the colouring step on the GT surface itself (exact geometry, the run's own segment and reconstruct
   artifacts): ≥ 90 % of the visible vertices within 0.1 of their part's colour (measured 97.6 %);
 - the whole pipeline, CLI to .glb: the generated mesh is rpg-tiny's, whose shape errors (a cabin a bit
-  too long) move some vertices onto the other part; measured 90.5 %, asserted ≥ 85 %.
+  too long) move some vertices onto the other part; measured 90.8 %, asserted ≥ 85 % so that a
+  retrained rpg-tiny does not fail it by a hair.
 
 The same run checks `--preview` (input views beside their renders, tiles ≥ 256 px) and `--save-cameras`
 (intrinsics of the original images).

@@ -194,24 +194,29 @@ def knot(P: _P) -> list[Part]:
     if kind == 0:
         p, q = _coprime_pair(P)
         a = P.u(0.25, 0.45)
-        curve = [[(1 + a * math.cos(q * t)) * math.cos(p * t), a * math.sin(q * t), (1 + a * math.cos(q * t)) * math.sin(p * t)] for t in ts]
+        curve = [[(1 + a * math.cos(q * t)) * math.cos(p * t), a * math.sin(q * t),
+                  (1 + a * math.cos(q * t)) * math.sin(p * t)] for t in ts]
     elif kind == 1:
         fx, fy, fz = P.rng.sample(range(1, 6), 3)  # distinct frequencies: a space curve, not a flat loop
         ph = [P.u(0, 2 * math.pi) for _ in range(3)]
         curve = [[math.sin(fx * t + ph[0]), math.sin(fy * t + ph[1]), math.sin(fz * t + ph[2])] for t in ts]
     else:
-        coef = [[P.u(-1, 1) / (h + 1) for _ in range(6)] for h in range(3)]
-        curve = [[sum(c[2 * d] * math.cos((h + 1) * t) + c[2 * d + 1] * math.sin((h + 1) * t) for h, c in enumerate(coef)) for d in range(3)] for t in ts]
+        coef = [[P.u(-1, 1) / (h + 1) for _ in range(6)] for h in range(3)]  # harmonic h, (cos, sin) per axis
+
+        def fourier(t: float, d: int) -> float:
+            return sum(c[2 * d] * math.cos((h + 1) * t) + c[2 * d + 1] * math.sin((h + 1) * t) for h, c in enumerate(coef))
+
+        curve = [[fourier(t, d) for d in range(3)] for t in ts]
     v = torch.tensor(curve)
     v = v - (v.max(0).values + v.min(0).values) / 2
     stand = P.p(0.25)
     fit = 0.75 if stand else 1.0
     r = P.u(0.04, 0.09)
     v = v * ((fit - r * 1.5) / float(v.norm(dim=-1).max()))
-    # resample to segments of about 0.09 (chord error ≤ ~0.004 where the curve bends with radius 0.25)
+    # resample to segments of about 0.12 (chord error ≤ ~0.007 where the curve bends with radius 0.25)
     seg = (torch.roll(v, -1, 0) - v).norm(dim=-1)
     arc = torch.cat([torch.zeros(1), torch.cumsum(seg, 0)])
-    m = int(min(max(float(arc[-1]) / 0.09, 48), 160))
+    m = int(min(max(float(arc[-1]) / 0.12, 40), 120))
     want = torch.arange(m) * (float(arc[-1]) / m)
     j = torch.searchsorted(arc, want, right=True).clamp(1, arc.shape[0] - 1) - 1
     frac = ((want - arc[j]) / seg[j.clamp(max=seg.shape[0] - 1)].clamp(min=1e-9))[:, None]
@@ -258,8 +263,8 @@ def _radius_profile(P: _P, r0: float, n: int) -> list[float]:
 
 
 def pipe(P: _P) -> list[Part]:
-    """Tubes along random Bézier curves (a main one and up to two branches from it), the radius constant,
-    tapering, bulging or ribbed; ends plain, flanged or bulbous."""
+    """Tubes along random Bézier curves (a main one and up to two branches from it, one solid), the
+    radius constant, tapering, bulging or ribbed; ends plain, flanged or bulbous."""
     n = 40
     main = _bezier(torch.tensor([[P.u(-1, 1), P.u(-1, 1), P.u(-1, 1)] for _ in range(P.i(3, 5))]), n)
     curves = [main]
@@ -272,14 +277,15 @@ def pipe(P: _P) -> list[Part]:
     r0 = P.u(0.04, 0.14)
     scale = (2.0 - 5 * r0) / float((hi - lo).max().clamp(min=1e-6))
     curves = [(c - (lo + hi) / 2) * scale for c in curves]
-    parts: list[Part] = []
     ends: list[tuple[Tensor, Tensor, float]] = []
-    for k, c in enumerate(curves):
-        rad = [max(x, 0.04) for x in _radius_profile(P, r0 if k == 0 else r0 * P.u(0.5, 1.0), c.shape[0])]
-        parts.append((S.tube(c, rad), P.c(0 if k == 0 else 1)))
-        ends.append((c[-1], c[-1] - c[-2], rad[-1]))
+    a, b, ra, rb = [], [], [], []
+    for k, c in enumerate(curves):  # one solid for all the tubes: one set of cell lists, no far points
+        rad = torch.tensor([max(x, 0.04) for x in _radius_profile(P, r0 if k == 0 else r0 * P.u(0.5, 1.0), c.shape[0])])
+        a, b, ra, rb = a + [c[:-1]], b + [c[1:]], ra + [rad[:-1]], rb + [rad[1:]]
+        ends.append((c[-1], c[-1] - c[-2], float(rad[-1])))
         if k == 0:
-            ends.append((c[0], c[0] - c[1], rad[0]))
+            ends.append((c[0], c[0] - c[1], float(rad[0])))
+    parts: list[Part] = [(S.round_cones(torch.cat(a), torch.cat(b), torch.cat(ra), torch.cat(rb)), P.c(0))]
     cap = P.i(0, 2) if P.p(0.5) else 0
     for pos, tangent, r in ends:
         if float(tangent.norm()) < 1e-6:

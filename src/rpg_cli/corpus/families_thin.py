@@ -1,11 +1,11 @@
 """Shape families: thin structures (see `registry.py`). Each builder takes a `_P` and returns coloured parts.
 
 Plates (flat, folded, curved), shells, framed panels, perforated sheets, poles, wire frames, tripods and
-lattices. Every thin member is at least `T_MIN` thick in the canonical cube: designs are laid out in
-units where the longest side is at most 2 (so normalisation only scales up), and a design that may be
-rotated arbitrarily fits the ball of radius 1 (any rotation keeps its bounding box within 2). Faces of
-touching parts are flush or at least ~0.03 apart: a smaller step is below what the canonical grids
-resolve and only blurs the surface there.
+lattices. Every sheet is at least `T_MIN` and every rod `R_MIN` (radius) thick in the canonical cube:
+designs are laid out in units where the longest side is at most 2 (so normalisation only scales up); a
+design turned by an arbitrary rotation either fits the unit ball or has its members made thicker by
+the factor its bounding box can grow by (`_pick_pose`). Faces of touching parts are flush or at least
+~0.03 apart: a smaller step is below what the canonical grids resolve and only blurs the surface.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Callable
 import torch
 
 from rpg_cli.corpus import sdf as S
-from rpg_cli.corpus.families_solids import AXIS_ROTATIONS, pose, ratio
+from rpg_cli.corpus.families_solids import AXIS_ROTATIONS, ratio
 from rpg_cli.corpus.sdf import SDF
 from rpg_cli.corpus.shapes import Part, _P
 

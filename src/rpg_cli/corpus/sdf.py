@@ -688,11 +688,16 @@ def _cone_chain_field(p: Tensor, a: Tensor, d: Tensor, L: Tensor, ra: Tensor, sn
     return -dist.min(dim=1).values
 
 
-def _cone_field_pairs(px: Tensor, py: Tensor, pz: Tensor, T: Tensor) -> Tensor:
+def _cone_field_pairs(px: Tensor, py: Tensor, pz: Tensor, T: Tensor, capsules: bool = False) -> Tensor:
     """Round-cone field for (point, cone) pairs: points (px, py, pz) [P] and the cones' parameter
-    columns T [10, P] = (start xyz, unit axis xyz, length, start radius, side sin, side cos) -> [P]."""
+    columns T [10, P] = (start xyz, unit axis xyz, length, start radius, side sin, side cos) -> [P].
+    `capsules`: every cone has one radius (side sin 0), so the capsule formula serves."""
     wx, wy, wz = px - T[0], py - T[1], pz - T[2]
     u = wx * T[3] + wy * T[4] + wz * T[5]
+    if capsules:
+        h = torch.minimum(u.clamp(min=0.0), T[6])
+        dx, dy, dz = wx - h * T[3], wy - h * T[4], wz - h * T[5]
+        return T[7] - (dx * dx + dy * dy + dz * dz).sqrt()
     ww = wx * wx + wy * wy + wz * wz
     v = (ww - u * u).clamp(min=0.0).sqrt()
     L, ra, sn, cs = T[6], T[7], T[8], T[9]
@@ -712,7 +717,7 @@ class _ConeCells:
     anywhere in the cell is never the maximum there, so leaving it out keeps the value exact.
     """
 
-    def __init__(self, mid: Tensor, reach: Tensor, inner: Tensor, lo: Tensor, hi: Tensor, per_axis: int = 40) -> None:
+    def __init__(self, mid: Tensor, reach: Tensor, inner: Tensor, lo: Tensor, hi: Tensor, per_axis: int = 48) -> None:
         ext = float((hi - lo).max())
         self.cell = max(ext * 1.7 / per_axis, 1e-3)
         pad = 0.35 * ext + self.cell  # points farther out are evaluated against every cone
@@ -775,6 +780,7 @@ def round_cones(a: Sequence[Sequence[float]], b: Sequence[Sequence[float]], ra: 
     inner = ra - sn * L / 2  # the mean radius: that ball about the middle lies in the cone
     reach = L / 2 + torch.maximum(ra, ra - sn * L)
     cells: list[_ConeCells] = []
+    capsules = bool((sn == 0).all())
 
     def direct(p: Tensor) -> Tensor:
         out = torch.full((p.shape[0],), -float("inf"))
@@ -796,7 +802,7 @@ def round_cones(a: Sequence[Sequence[float]], b: Sequence[Sequence[float]], ra: 
             pc = p[s:s + chunk]
             idx, pi, si = cells[0].pairs(pc)
             q = pc[idx]
-            val = _cone_field_pairs(q[:, 0][pi], q[:, 1][pi], q[:, 2][pi], table[:, si])
+            val = _cone_field_pairs(q[:, 0][pi], q[:, 1][pi], q[:, 2][pi], table[:, si], capsules)
             out[s + idx] = torch.full((idx.shape[0],), -float("inf")).scatter_reduce(0, pi, val, reduce="amax")
             done[s + idx] = True
         rest = (~done).nonzero().squeeze(1)  # beyond the grid: every cone
