@@ -190,7 +190,7 @@ def test_failed_row_is_recorded_and_skipped(run, tmp_path, monkeypatch):
         calls.append(params.init)
         raise EmptySurfaceError("the decoded field has no surface at level 0")
 
-    monkeypatch.setattr(B, "run_pipeline", empty)
+    monkeypatch.setattr(B.run, "run_pipeline", empty)  # where run_bench looks it up
     shape, recon = run["models"]
     spec = B.BenchSpec(
         dataset=run["ds"], out=tmp_path / "o", configs=tuple(B.configurations("pad,interp")),

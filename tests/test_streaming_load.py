@@ -167,8 +167,8 @@ def test_bench_reconstructs_every_object_before_the_shape_stages(random_models, 
         (ds / name).mkdir(parents=True)
         (ds / name / "render_cond").symlink_to(src, target_is_directory=True)
     made = []
-    real = B._Models
-    monkeypatch.setattr(B, "_Models", lambda: made.append(real()) or made[-1])
+    real = B.run._Models
+    monkeypatch.setattr(B.run, "_Models", lambda: made.append(real()) or made[-1])
     shape, recon = random_models
     spec = B.BenchSpec(dataset=ds, out=tmp_path / "o", configs=tuple(B.configurations("pad,interp")),
                        base=RunParams(steps=1, octree_resolution=32, weights=str(shape), recon_weights=str(recon),

@@ -10,8 +10,8 @@ scaled ICP from 4 yaw starts, Chamfer-L1 / F@0.1):
 
 Search, per query: (1) pre-filter at 2,000 points with no ICP (the bank shapes and the query are both
 normalised to the cube; the CD is the minimum over the 4 yaw rotations about +Y, a rotation only —
-no fitting); (2) the best `--icp-top` candidates are re-meshed and scored by `evaluate_meshes` at
-10,000 samples (ICP); (3) the best of those is re-scored at 100,000 samples. The bank is drawn from
+no fitting); (2) the best `--icp-top` candidates are meshed at 64 and scored by `evaluate_meshes` at 5,000
+samples (scaled ICP, 4 yaw starts); (3) the best of those, meshed at 128, is re-scored at 100,000 samples. The bank is drawn from
 the train split as an explicit plan: shape i is family FAMILIES[i % F] with seed i // F (FAMILIES =
 `rpg_cli.corpus.CATEGORIES` at the time the bank is built, recorded in the cache file). The bank's
 point sets are cached under `--cache` (regenerable, never committed).
@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PREFILTER_POINTS = 2000
 DT_RES = 40  # nodes per axis of the pre-filter's distance grids on [-DT_BOUND, DT_BOUND]^3
 DT_BOUND = 1.1
-ICP_SAMPLES = 10_000
+ICP_SAMPLES = 5_000
 FINAL_SAMPLES = 100_000
 
 
@@ -144,12 +144,11 @@ def _score(args) -> dict:
     name, (qv, qf), candidates = args
     best = None
     for family, seed, pre in candidates:
-        v, f = _world_mesh(family, seed, 96)
-        r = evaluate_meshes((v, f), (qv, qf), samples=ICP_SAMPLES)
+        r = evaluate_meshes(_world_mesh(family, seed, 64), (qv, qf), samples=ICP_SAMPLES)
         if best is None or r.chamfer_l1 < best[2]:
-            best = (family, seed, r.chamfer_l1, (v, f))
-    family, seed, _, mesh = best
-    final = evaluate_meshes(mesh, (qv, qf), samples=FINAL_SAMPLES)
+            best = (family, seed, r.chamfer_l1)
+    family, seed, _ = best
+    final = evaluate_meshes(_world_mesh(family, seed, 128), (qv, qf), samples=FINAL_SAMPLES)
     return {"query": name, "nearest": f"{family}:{seed}", "cd_l1": final.chamfer_l1, "f_score": final.fscore}
 
 

@@ -119,14 +119,18 @@ def _work(job) -> tuple[str, int, float]:
     torch.set_num_threads(1)
     kind, path, items, args = job
     t0 = time.perf_counter()
-    out = []
+    out, failed = [], []
     for i, (family, seed) in items:
-        d = shape_geo(family, seed, args["resolution"]) if kind == "geo" else _views(family, seed, args["views"],
-                                                                                      args["appearance"])
+        try:
+            d = shape_geo(family, seed, args["resolution"]) if kind == "geo" else _views(family, seed, args["views"],
+                                                                                          args["appearance"])
+        except Exception as e:  # a builder bug must not stop the data set: the item is left out and reported
+            failed.append(f"{i} {family}:{seed} {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+            continue
         d["item"] = np.int64(i)
         out.append(d)
-    nbytes = _save(Path(path), out)
-    return path, nbytes, time.perf_counter() - t0
+    nbytes = _save(Path(path), out) if out else 0
+    return path, nbytes, time.perf_counter() - t0, failed
 
 
 def measure(n: int, resolution: int) -> None:
@@ -186,8 +190,12 @@ def main() -> None:
     print(f"{len(plan)} items, {len(jobs)} shards to write under {out}", flush=True)
     t0, done, total_bytes = time.perf_counter(), 0, 0
     with mp.get_context("spawn").Pool(a.workers) as pool:
-        for path, nbytes, secs in pool.imap_unordered(_work, jobs):
+        for path, nbytes, secs, failed in pool.imap_unordered(_work, jobs):
             done += 1
+            if failed:
+                with open(out / "failed.txt", "a") as fh:
+                    fh.write("".join(line + "\n" for line in failed))
+                print(f"{Path(path).name}: {len(failed)} items failed to build (see failed.txt)", flush=True)
             total_bytes += nbytes
             el = time.perf_counter() - t0
             print(f"{Path(path).name}: {secs:.0f} s, {nbytes / 1e6:.1f} MB; {done}/{len(jobs)} shards, "

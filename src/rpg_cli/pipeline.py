@@ -67,6 +67,7 @@ INITS = ("random", "inv", "pad", "interp")
 DTYPE_CHOICES = ("auto", "fp32", "bf16", "fp16")
 MAPPINGS = ("linear", "sigmoid", "exp")
 OCTREE_PRESETS = (196, 256, 384)
+MASK_REFINE = ("none", "cameras", "carve")
 
 
 @dataclass(frozen=True)
@@ -132,6 +133,9 @@ class RunParams:
     """Drop the lowest-confidence percentile of reconstructed points."""
     points_from: str | None = None  # None: the reconstruction checkpoint's recommendation
     """depth (depth + cameras) | point_head."""
+    mask_refine: str = "none"
+    """Test-time use of the masks in reconstruct: none | cameras (principal points from the crops,
+    cameras refined to silhouette consistency) | carve (also drop points outside other views' masks)."""
     keep_floaters: bool = False
     """Keep small disconnected mesh fragments."""
     max_faces: int | None = None
@@ -180,6 +184,8 @@ class RunParams:
             raise InputError(f"--recon-kind: must be ca-vggt or vggt, got {self.recon_kind!r}")
         if self.points_from not in (None, "depth", "point_head"):
             raise InputError(f"--points-from: must be depth or point_head, got {self.points_from!r}")
+        if self.mask_refine not in MASK_REFINE:
+            raise InputError(f"--mask-refine: must be one of {', '.join(MASK_REFINE)}, got {self.mask_refine!r}")
         if not 0 <= self.conf_drop_percentile < 100:
             raise InputError(f"--conf-drop: must be in [0, 100), got {self.conf_drop_percentile}")
         if self.max_faces is not None and self.max_faces < 4:

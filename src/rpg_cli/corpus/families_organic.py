@@ -779,7 +779,8 @@ def plant(P: _P) -> list[Part]:
                 leaves.append(_leaf(pts[-1], d, [1, 0, 0], P.u(0.1, 0.2), P.u(0.04, 0.08)))
     if stems:
         parts.append((_join(stems), P.c(2) if kind == 3 else (0.35, 0.55, 0.25)))
-    parts.append((_join(leaves), P.c(2)))
+    if leaves:  # flowers may come without leaves
+        parts.append((_join(leaves), P.c(2)))
     if flowers:
         parts.append((_join(flowers), P.c(3)))
     return parts

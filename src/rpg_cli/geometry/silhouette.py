@@ -125,9 +125,9 @@ def _even(idx: torch.Tensor, k: int) -> torch.Tensor:
 
 
 def refine_cameras(points: torch.Tensor, view_index: torch.Tensor, pixels: torch.Tensor, masks: torch.Tensor,
-                   w2c: torch.Tensor, intrinsics: torch.Tensor, attached: bool = False, steps: int = 80,
-                   lr: float = 0.5, focal: bool = True, prior: float = 0.02, robust_px: float = 3.0,
-                   max_points: int = 4000) -> RefineResult:
+                   w2c: torch.Tensor, intrinsics: torch.Tensor, attached: bool = False, steps: int = 60,
+                   lr: float = 1.0, focal: bool = True, prior: float = 0.02, robust_px: float = 3.0,
+                   max_points: int = 1500) -> RefineResult:
     """Refine every view's camera so that the cloud is consistent with the masks (module doc).
 
     Args:

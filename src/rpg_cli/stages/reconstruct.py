@@ -12,6 +12,13 @@ the cameras (method.md §4).
 
 Points come from depth + cameras (default) or the point head; pixels outside the masks and the
 lowest-confidence percentile are dropped. Normals from each view's point map, oriented to its camera.
+
+`--mask-refine` (test-time use of the masks, `rpg_cli.geometry.silhouette`): `cameras` takes each
+view's principal point from its crop box (the original image's centre mapped into the cut image,
+where the network's encoding has none) and refines every predicted camera (rotation, translation,
+focal) so that the points project inside every other view's mask and onto their own pixels (depth
+points move with their camera; the reference view stays fixed); `carve` also drops the points that
+project outside another view's mask (by > 2 px), unless that would drop more than half of them.
 """
 
 from __future__ import annotations
@@ -44,6 +51,9 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
             own["view_files"] = [Path(f).name for f in p.images]
         return own
     own: dict[str, Any] = {"points_from": p.points_from, "conf_drop_percentile": p.conf_drop_percentile}
+    if p.mask_refine != "none" and not p.gt_points:
+        own["mask_refine"] = p.mask_refine
+        own["mask_refine_version"] = 1
     if p.gt_points:
         own["gt_points"] = file_digest(p.gt_points)
         own["gt_points_samples"] = 100_000
@@ -135,21 +145,48 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
     w2c, K = _to44(extr[0].double()), intr[0].double()
     depth = out["depth"][0, ..., 0].float().cpu()
     depth_conf = out["depth_conf"][0].float().cpu()
+    refine = params.get("mask_refine", "none")
+    if refine != "none":
+        K = _crop_principal_points(K, seg, H, W)
     if params["points_from"] == "depth":
         world = depth_to_world_points(depth, w2c[:, :3].float(), K.float())
         conf_map = depth_conf
     else:
         world = out["world_points"][0].float().cpu()
         conf_map = out["world_points_conf"][0].float().cpu()
-    normals_map = point_map_normals(world, w2c.float())
     pts, conf, view, pix = select_points(world, conf_map, masks, drop_percentile=params["conf_drop_percentile"])
     if pts.shape[0] < 16:
         raise InputError(f"{p.images[0]}: the reconstruction kept only {pts.shape[0]} points; check the masks (--masks)")
     pix = pix.long()
-    nrm = normals_map[view, pix[:, 1], pix[:, 0]]
-    col = images.permute(0, 2, 3, 1)[view, pix[:, 1], pix[:, 0]]
+    refine_meta: dict[str, Any] = {}
+    w2c_orient = w2c  # the cameras the normals face (the network's, or the refined ones)
     if p.gt_cameras:
         w2c, K = _gt_cameras(p, seg)
+    elif refine != "none" and V > 1:
+        from rpg_cli.geometry.silhouette import refine_cameras
+
+        attached = params["points_from"] == "depth"
+        r = refine_cameras(pts, view, pix, masks, w2c, K, attached=attached)
+        w2c, K = r.w2c, r.intrinsics
+        w2c_orient = w2c
+        if attached:  # the depth points follow their refined cameras
+            world = depth_to_world_points(depth, w2c[:, :3].float(), K.float())
+            pts = world[view, pix[:, 1], pix[:, 0]]
+        refine_meta = {"inside_before": round(r.inside_before, 4), "inside_after": round(r.inside_after, 4),
+                       "own_px_before": round(r.own_px_before, 2), "own_px_after": round(r.own_px_after, 2)}
+    if refine == "carve" and V > 1:
+        from rpg_cli.geometry.silhouette import silhouette_keep
+
+        keep = silhouette_keep(pts, view, masks, w2c, K, margin_px=2.0)
+        kept = float(keep.float().mean())
+        refine_meta["carve_kept"] = round(kept, 4)
+        if kept >= 0.5 and int(keep.sum()) >= 16:
+            pts, conf, view, pix = pts[keep], conf[keep], view[keep], pix[keep]
+        else:
+            refine_meta["carve_skipped"] = True
+    normals_map = point_map_normals(world, w2c_orient.float())
+    nrm = normals_map[view, pix[:, 1], pix[:, 0]]
+    col = images.permute(0, 2, 3, 1)[view, pix[:, 1], pix[:, 0]]
     similarity = torch.eye(4, dtype=torch.float64)
     if params["kind"] == "vggt":
         from rpg_cli.geometry.canonicalize import canonicalize_vggt
@@ -177,8 +214,22 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
             "world_points": world.numpy().astype(np.float32),
             "similarity": similarity.numpy(),
         },
-        meta={"kind": params["kind"], "points": int(pts.shape[0]), "canonical": "cube", "colors": "images"},
+        meta={"kind": params["kind"], "points": int(pts.shape[0]), "canonical": "cube", "colors": "images",
+              **({"mask_refine": refine_meta} if refine_meta else {})},
     )
+
+
+def _crop_principal_points(K: torch.Tensor, seg: Artifact, H: int, W: int) -> torch.Tensor:
+    """Intrinsics `[V, 3, 3]` with each principal point moved to the original image's centre as the
+    view's crop box maps it into the H × W reconstruction input (a photo's principal point is its centre;
+    an object crop moves it off the input's centre, which the pose encoding cannot express)."""
+    K = K.clone()
+    sizes = np.asarray(seg["original_sizes"])
+    for i, box in enumerate(np.asarray(seg["recon_boxes"])):
+        h0, w0 = (float(x) for x in sizes[i])
+        c = box_affine(box, W, H) @ torch.tensor([w0 / 2, h0 / 2, 1.0], dtype=torch.float64)
+        K[i, 0, 2], K[i, 1, 2] = c[0].to(K.dtype), c[1].to(K.dtype)
+    return K
 
 
 def _apply(S: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
