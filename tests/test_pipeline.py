@@ -207,3 +207,52 @@ def test_reconstruct_writes_colours_and_reports_them(base, tmp_path):
     res = CliRunner().invoke(app, [*args, "-o", str(grey), "--no-color"])
     assert res.exit_code == 0 and json.loads(res.stdout)["color"] is None
     assert load_mesh_with_colors(grey)[2] is None
+
+
+def test_mask_refinement_is_a_reconstruct_parameter(base, tmp_path):
+    """`mask_refine` keys the reconstruct stage only (none keeps the old key), moves the cameras
+    deterministically, and carving only ever removes points."""
+    from rpg_cli.errors import InputError
+
+    wd = tmp_path / "w"
+    plain = run_pipeline(replace(base, points_from="depth"), wd, until="select")
+    refined = run_pipeline(replace(base, points_from="depth", mask_refine="cameras"), wd, until="select")
+    assert computed(refined) == ["reconstruct", "select"]
+    a, b = plain.artifacts["reconstruct"], refined.artifacts["reconstruct"]
+    assert not np.allclose(np.asarray(a["w2c"])[1], np.asarray(b["w2c"])[1])
+    assert np.allclose(np.asarray(a["w2c"])[0], np.asarray(b["w2c"])[0])  # the reference camera is the gauge
+    assert len(a["points"]) == len(b["points"])
+    assert {"inside_before", "inside_after"} <= set(b.header["meta"]["mask_refine"])
+    carved = run_pipeline(replace(base, points_from="depth", mask_refine="carve"), wd, until="reconstruct")
+    c = carved.artifacts["reconstruct"]
+    assert np.allclose(np.asarray(c["w2c"]), np.asarray(b["w2c"]))  # the same cameras, then carving
+    assert len(c["points"]) <= len(b["points"]) and "carve_kept" in c.header["meta"]["mask_refine"]
+    again = run_pipeline(replace(base, points_from="depth", mask_refine="carve"), tmp_path / "w2", until="reconstruct")
+    assert np.array_equal(np.asarray(again.artifacts["reconstruct"]["points"]), np.asarray(c["points"]))
+    with pytest.raises(InputError, match="--mask-refine"):
+        replace(base, mask_refine="hull").validate()
+
+
+def test_mask_refinement_default_follows_the_recon_checkpoint(base, random_models, tmp_path):
+    import json
+    import shutil
+
+    from rpg_cli.errors import RpgError
+    from rpg_cli.stages.model_configs import read_recon_config
+
+    _, recon = random_models
+    rec = tmp_path / "recon_carve"
+    shutil.copytree(recon, rec)
+    cfg = json.loads((rec / "config.json").read_text())
+    cfg["rpg"]["mask_refine"] = "carve"
+    (rec / "config.json").write_text(json.dumps(cfg))
+    wd = tmp_path / "w"
+    by_default = run_pipeline(replace(base, recon_weights=str(rec)), wd, until="reconstruct")
+    assert by_default.params.mask_refine == "carve"
+    assert computed(run_pipeline(replace(base, recon_weights=str(rec), mask_refine="carve"), wd, until="reconstruct")) == []
+    assert run_pipeline(base, tmp_path / "w2", until="reconstruct").params.mask_refine == "none"
+    cfg["rpg"]["mask_refine"] = "hull"
+    (rec / "config.json").write_text(json.dumps(cfg))
+    read_recon_config.cache_clear()
+    with pytest.raises(RpgError, match="mask_refine"):
+        run_pipeline(replace(base, recon_weights=str(rec)), tmp_path / "w3", until="reconstruct")

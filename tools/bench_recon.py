@@ -18,7 +18,8 @@ Per source (and mode), the mean over objects of:
     conf_spearman        Spearman ρ between confidence and −error over all masked points before the
                          confidence drop (error = distance to the GT surface, no alignment)
     recon_s              seconds of the reconstruct stage
-Keys are the source names (`depth`, `point_head`), with `+<mode>` appended for a mode other than none.
+Keys are the source names (`depth`, `point_head`), with `+<mode>` appended for a mode given other than
+none (without `--mask-refine`, each run uses the checkpoint's recommendation, `rpg.mask_refine`).
 
 Usage: python tools/bench_recon.py DATASET [--points-from depth,point_head] [--mask-refine none,carve]
            [--recon-weights DIR] [--json [OUT]]     (--json alone: one JSON object on stdout)
@@ -67,12 +68,12 @@ def relative_rotation_errors_deg(w2c_pred: np.ndarray, w2c_gt: np.ndarray) -> li
     return out
 
 
-def row_key(src: str, mode: str) -> str:
-    return src if mode == "none" else f"{src}+{mode}"
+def row_key(src: str, mode: str | None) -> str:
+    return src if mode in (None, "none") else f"{src}+{mode}"
 
 
 def bench_object(rc: Path, views: str, sources: list[str], recon_weights: str | None,
-                 modes: tuple[str, ...] = ("none",)) -> dict[str, dict]:
+                 modes: tuple[str | None, ...] = (None,)) -> dict[str, dict]:
     files = sorted(p for p in rc.iterdir() if p.suffix.lower() == ".png")
     ids = parse_views(views, len(files))
     cams = load_transforms(rc / "transforms.json")
@@ -99,8 +100,9 @@ def bench_object(rc: Path, views: str, sources: list[str], recon_weights: str | 
                 m = evaluate_points(pts, gt_pts, tau=0.1)
                 w2c = np.asarray(art["w2c"])
                 # calibration over every masked point: no confidence drop, no carving
+                resolved = res.params.mask_refine  # None: the checkpoint's recommendation
                 cal = run_pipeline(replace(p, conf_drop_percentile=0.0,
-                                           mask_refine="cameras" if mode == "carve" else mode), work,
+                                           mask_refine="cameras" if resolved == "carve" else resolved), work,
                                    until="reconstruct").artifacts["reconstruct"]
                 err = nearest_distances(np.asarray(cal["points"], np.float32), gt_pts)
                 rho = float(spearmanr(np.asarray(cal["conf"], np.float64), -np.asarray(err, np.float64)).statistic)
@@ -122,7 +124,8 @@ def main() -> None:
     ap.add_argument("dataset", type=Path)
     ap.add_argument("--views", default="9,18,19,20")
     ap.add_argument("--points-from", default="depth,point_head")
-    ap.add_argument("--mask-refine", default=RunParams().mask_refine, help="comma list of none,cameras,carve")
+    ap.add_argument("--mask-refine", default="",
+                    help="comma list of none,cameras,carve (default: the checkpoint's recommendation, rpg.mask_refine)")
     ap.add_argument("--recon-weights", default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", nargs="?", const="-", default=None, metavar="OUT",
@@ -130,7 +133,7 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     sources = a.points_from.split(",")
-    modes = tuple(a.mask_refine.split(","))
+    modes = tuple(a.mask_refine.split(",")) if a.mask_refine else (None,)
     to_stdout = a.json == "-"
     log = sys.stderr if to_stdout else sys.stdout
     rows = {}

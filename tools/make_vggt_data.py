@@ -43,7 +43,8 @@ def v1_category(seed: int) -> str:
 
 
 def shape_views(seed: int, views: int, size: int, resolution: int, family: str | None = None,
-                appearance: bool = False) -> dict[str, np.ndarray]:
+                appearance: bool = False, recon: int = RECON) -> dict[str, np.ndarray]:
+    """One shape's views cut to `recon`² (CA-VGGT's input size) as the segment stage cuts them."""
     family = family or v1_category(seed)
     shape = make_shape(family, seed)
     v, f = shape.mesh(resolution)
@@ -66,12 +67,12 @@ def shape_views(seed: int, views: int, size: int, resolution: int, family: str |
     for i, r in enumerate(full):
         a = r.rgba.numpy()
         comp = composite_on_white(a[..., :3], a[..., 3])
-        img, _, box = recon_preprocess(comp, a[..., 3] > 127, RECON, "object")
+        img, _, box = recon_preprocess(comp, a[..., 3] > 127, recon, "object")
         rgba.append(np.concatenate([(img.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8),
-                                    np.full((RECON, RECON, 1), 255, np.uint8)], -1))
-        Ks.append((box_affine(box, RECON, RECON) @ cams.K[i].double()).float())
+                                    np.full((recon, recon, 1), 255, np.uint8)], -1))
+        Ks.append((box_affine(box, recon, recon) @ cams.K[i].double()).float())
     K = torch.stack(Ks)
-    small = render_views(world, f, K, cams.w2c, RECON, RECON)
+    small = render_views(world, f, K, cams.w2c, recon, recon)
     depth = torch.stack([torch.where(torch.isfinite(r.depth), r.depth, torch.zeros(())) for r in small])
     w2c = transform_cameras(cams.w2c, DATASET_TO_CANONICAL)
     return dict(rgba=np.stack(rgba), depth=(depth * 2.0).numpy().astype(np.float16),  # canonical units

@@ -17,7 +17,8 @@ Shard `geo_<first item:07d>.npz` holds `--shard-size` consecutive items (arrays 
     item     []      int64    the plan index; seed [] int64; family [] str
 With `--views V`, shard `views_<first item:07d>.npz` holds the CA-VGGT renders of the same items exactly as
 the pipeline sees them (tools/make_vggt_data.py's procedure, `bench` protocol, seeded per shape), with
-the shape's appearance when `--appearance` is given (materials, textures, gloss, glass: seeded per shape).
+the shape's appearance when `--appearance` is given (materials, textures, gloss, glass: seeded per shape),
+cut to `--recon-size`² (112 default; write other sizes into another `--out`).
 
 Shards are a regenerable cache under runs/ (never committed): written to a temporary file and renamed,
 skipped when present, so a killed run resumes where it stopped. `--workers 2` runs two processes
@@ -106,11 +107,11 @@ def _save(path: Path, items: list[dict[str, np.ndarray]]) -> int:
     return len(buf.getvalue())
 
 
-def _views(family: str, seed: int, n_views: int, appearance: bool) -> dict[str, np.ndarray]:
+def _views(family: str, seed: int, n_views: int, appearance: bool, recon: int = 112) -> dict[str, np.ndarray]:
     sys.path.insert(0, str(ROOT / "tools"))
     from make_vggt_data import shape_views  # noqa: E402  (tools/ is not a package)
 
-    return shape_views(seed, n_views, 256, 96, family=family, appearance=appearance)
+    return shape_views(seed, n_views, 256, 96, family=family, appearance=appearance, recon=recon)
 
 
 def _work(job) -> tuple[str, int, float]:
@@ -122,8 +123,8 @@ def _work(job) -> tuple[str, int, float]:
     out, failed = [], []
     for i, (family, seed) in items:
         try:
-            d = shape_geo(family, seed, args["resolution"]) if kind == "geo" else _views(family, seed, args["views"],
-                                                                                          args["appearance"])
+            d = shape_geo(family, seed, args["resolution"]) if kind == "geo" else _views(
+                family, seed, args["views"], args["appearance"], args.get("recon_size", 112))
         except Exception as e:  # a builder bug must not stop the data set: the item is left out and reported
             failed.append(f"{i} {family}:{seed} {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
             continue
@@ -170,6 +171,8 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=96, help="marching-cubes resolution of the GT surface")
     ap.add_argument("--views", type=int, default=0, help="also write CA-VGGT renders, this many per shape")
     ap.add_argument("--appearance", action="store_true", help="renders with the shapes' seeded appearance")
+    ap.add_argument("--recon-size", type=int, default=112,
+                    help="side of the CA-VGGT input the views are cut to (a multiple of 14; 140 for 10x10 patches)")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "world")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--measure", type=int, default=0, help="only measure the cost over this many shapes")
@@ -179,7 +182,9 @@ def main() -> None:
     out = a.out / a.split
     plan = load_or_write_plan(out, [f for f in a.families.split(",") if f], a.split, a.count)
     kinds = ["geo"] + (["views"] if a.views else [])
-    args = {"resolution": a.resolution, "views": a.views, "appearance": a.appearance}
+    if a.recon_size % 14:
+        raise SystemExit(f"--recon-size: must be a multiple of 14 (the patch size), got {a.recon_size}")
+    args = {"resolution": a.resolution, "views": a.views, "appearance": a.appearance, "recon_size": a.recon_size}
     jobs = []
     for kind in kinds:
         for s0 in range(0, len(plan), a.shard_size):

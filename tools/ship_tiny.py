@@ -103,7 +103,8 @@ def ship_vggt(export: Path | None = None) -> None:
     vx = torch.load(export or C.RUNS / "vggt" / "export.pt", weights_only=False)
     cfg = json.loads(json.dumps(vx["config"]))
     meta = vx["meta"]
-    cfg["rpg"] = {"kind": "ca-vggt", "max_views": 8, "image_size": C.VGGT_IMAGE_SIZE, "preprocess_mode": "object",
+    cfg["rpg"] = {"kind": "ca-vggt", "max_views": 8, "image_size": int(cfg.get("img_size", C.VGGT_IMAGE_SIZE)),
+                  "preprocess_mode": "object",
                   "training": {**CORPUS, "steps": int(meta["step"]), "wall_s": round(float(meta["elapsed"]), 1),
                                "final_loss_ema": round(float(meta["loss_ema"]), 5), "shapes": int(meta["shapes"]),
                                "views_per_sample": "1-6", **meta.get("stages", {})}}

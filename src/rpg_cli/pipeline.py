@@ -133,7 +133,7 @@ class RunParams:
     """Drop the lowest-confidence percentile of reconstructed points."""
     points_from: str | None = None  # None: the reconstruction checkpoint's recommendation
     """depth (depth + cameras) | point_head."""
-    mask_refine: str = "none"
+    mask_refine: str | None = None  # None: the reconstruction checkpoint's recommendation
     """Test-time use of the masks in reconstruct: none | cameras (principal points from the crops,
     cameras refined to silhouette consistency) | carve (also drop points outside other views' masks)."""
     keep_floaters: bool = False
@@ -184,7 +184,7 @@ class RunParams:
             raise InputError(f"--recon-kind: must be ca-vggt or vggt, got {self.recon_kind!r}")
         if self.points_from not in (None, "depth", "point_head"):
             raise InputError(f"--points-from: must be depth or point_head, got {self.points_from!r}")
-        if self.mask_refine not in MASK_REFINE:
+        if self.mask_refine is not None and self.mask_refine not in MASK_REFINE:
             raise InputError(f"--mask-refine: must be one of {', '.join(MASK_REFINE)}, got {self.mask_refine!r}")
         if not 0 <= self.conf_drop_percentile < 100:
             raise InputError(f"--conf-drop: must be in [0, 100), got {self.conf_drop_percentile}")
@@ -292,6 +292,8 @@ def run_pipeline(
         params = replace(params, guidance=recommended_guidance(params))
     if params.points_from is None:
         params = replace(params, points_from=recommended_points_from(params))
+    if params.mask_refine is None:
+        params = replace(params, mask_refine=recommended_mask_refine(params))
     if ctx is None:
         ctx = StageContext(params=params, device=params.device)
     else:
@@ -393,6 +395,17 @@ def recommended_points_from(params: RunParams) -> str:
     if params.cloud is not None or params.gt_points is not None or not params.images:
         return "depth"
     return recon_config(StageContext(params=params)).points_from
+
+
+def recommended_mask_refine(params: RunParams) -> str:
+    """The test-time use of the masks a reconstruction checkpoint recommends (`rpg.mask_refine` in its
+    config.json, measured with its `rpg.points_from`; none when absent). Runs without a reconstruction
+    network use none."""
+    from rpg_cli.stages.model_configs import recon_config
+
+    if params.cloud is not None or params.gt_points is not None or not params.images:
+        return "none"
+    return recon_config(StageContext(params=params)).mask_refine
 
 
 def check_view_limits(params: RunParams, ctx: StageContext, names: list[str]) -> None:

@@ -111,8 +111,8 @@ def _fold_polyline(P: _P, folds: int) -> list[tuple[float, float]]:
 
 
 def folded_plate(P: _P) -> list[Part]:
-    """A plate with 2–4 folds (zig-zag, U, Z, hooks ...): each face a part, bends rounded by the stroke."""
-    folds = P.i(2, 4)
+    """A plate with 1–4 folds (V, L, zig-zag, U, Z, hooks ...): each face a part, bends rounded by the stroke."""
+    folds = P.i(1, 4)
     pts = torch.tensor(_fold_polyline(P, folds))
     lo, hi = pts.min(0).values, pts.max(0).values
     pts = (pts - (lo + hi) / 2) * (1.9 / float((hi - lo).max()))  # the profile's longest side 1.9

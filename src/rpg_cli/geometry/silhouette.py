@@ -1,13 +1,15 @@
 """Silhouette consistency at test time: the masks of the input views refine the cameras and carve the cloud.
 
 Every surface point of the object projects inside every view's mask. A reconstruction's points and
-cameras rarely satisfy this. Two pure-torch functions use it:
+cameras rarely satisfy this. Two torch functions use it (the masks' distance maps come from scipy):
 
 - `refine_cameras`: per view, a small correction of the camera-from-world pose (rotation about the
   camera centre, translation) and of the focal length, found by a fixed number of Adam steps on
       own term     robust reprojection error of the view's own points onto the pixels they came from
                    (a camera consistent with its point map: PnP), and
       inside term  robust distance (pixels) from each other view's point to this view's mask,
+      fusion term  (attached points) no other view's point in front of this view's depth surface
+                   (free space: a saturating penalty, so points hidden behind it do not pull),
   + a small prior toward the starting camera. Points are either fixed (the point head's map: the
   cameras move to fit the cloud) or `attached` (depth × camera: a view's points are its depth along
   the refined rays, so they move with its camera; the own term is then zero and view 0 stays fixed as
@@ -127,7 +129,7 @@ def _even(idx: torch.Tensor, k: int) -> torch.Tensor:
 def refine_cameras(points: torch.Tensor, view_index: torch.Tensor, pixels: torch.Tensor, masks: torch.Tensor,
                    w2c: torch.Tensor, intrinsics: torch.Tensor, attached: bool = False, steps: int = 60,
                    lr: float = 1.0, focal: bool = True, prior: float = 0.02, robust_px: float = 3.0,
-                   max_points: int = 1500) -> RefineResult:
+                   max_points: int = 1500, fusion: float = 0.05) -> RefineResult:
     """Refine every view's camera so that the cloud is consistent with the masks (module doc).
 
     Args:
@@ -137,6 +139,9 @@ def refine_cameras(points: torch.Tensor, view_index: torch.Tensor, pixels: torch
         steps, lr: Adam steps and learning rate (pixel units). focal: also refine each focal length.
         prior: weight of the squared parameters (pixels²) keeping the cameras near their start.
         robust_px: scale of the robust penalty. max_points: evenly spaced subsample of each view's points.
+        fusion: attached points only: relative depth tolerance of the fusion term (0 = off): a saturating
+            penalty g / (1 + g), g = (max(0, D_w − z_w(p)) / (fusion · D_w))², for another view's point p
+            landing in front of view w's depth map D_w (its own points' depths) at π_w(p).
     """
     check_shape(points, "[N, 3]", "points")
     n = points.shape[0]
@@ -177,6 +182,12 @@ def refine_cameras(points: torch.Tensor, view_index: torch.Tensor, pixels: torch
         free[:, 6] = 0.0
     opt = torch.optim.Adam([params], lr=lr)
 
+    # attached: each view's depth map (its own points' depths, NaN elsewhere) for the fusion term
+    dmap = torch.full((V, H, W), float("nan"), dtype=dt)
+    if attached:
+        z_all = torch.einsum("nj,nj->n", w2c[vi, 2, :3], P0) + w2c[vi, 2, 3]
+        dmap[vi, pixels[:, 1].long(), pixels[:, 0].long()] = z_all
+
     def world_points(R, t, K2):
         if not attached:
             return P0s
@@ -194,7 +205,17 @@ def refine_cameras(points: torch.Tensor, view_index: torch.Tensor, pixels: torch
         own = (uv[vis, torch.arange(P.shape[0])] - pixs).norm(dim=-1)
         inside = (_robust(d_out, robust_px) * other).sum() / other.sum().clamp(min=1)
         own_l = _robust(own, robust_px).mean() if not attached else own.new_zeros(())
-        return own_l + inside + prior * (q ** 2).mean(), (R, t, K2, P, d_out, own)
+        fuse = own.new_zeros(())
+        if attached and fusion > 0:  # depths agree where another view's point lands on this view's surface
+            col, row = uv[..., 0].floor().long(), uv[..., 1].floor().long()
+            ok = other & (col >= 0) & (col < W) & (row >= 0) & (row < H) & (z > 1e-3)
+            d_ref = dmap[torch.arange(V)[:, None].expand_as(col), row.clamp(0, H - 1), col.clamp(0, W - 1)]
+            ok = ok & torch.isfinite(d_ref)
+            if bool(ok.any()):
+                r = ((z - torch.nan_to_num(d_ref, nan=1.0)) / torch.nan_to_num(d_ref, nan=1.0).abs().clamp(min=1e-6))
+                g = (r.clamp(max=0) / fusion) ** 2  # only free-space violations: p in front of w's surface
+                fuse = robust_px * (g / (1 + g) * ok).sum() / ok.sum()
+        return own_l + inside + fuse + prior * (q ** 2).mean(), (R, t, K2, P, d_out, own)
 
     with torch.no_grad():
         _, (_, _, _, _, d0, own0) = losses(params)

@@ -110,6 +110,8 @@ class ReconConfigSummary:
     points_from: str = "depth"
     cpu_dtype: str | None = None
     """`rpg.cpu_dtype` of `config.json` (see `ShapeConfigSummary.cpu_dtype`)."""
+    mask_refine: str = "none"
+    """`rpg.mask_refine`: the recommended test-time use of the masks (none | cameras | carve)."""
 
 
 def recon_config(ctx: "StageContext") -> ReconConfigSummary:
@@ -142,7 +144,15 @@ def read_recon_config(folder: str, kind_override: str | None = None) -> ReconCon
         preprocess_mode=str(rpg.get("preprocess_mode") or "crop"),
         points_from=_points_from(rpg.get("points_from"), path),
         cpu_dtype=_cpu_dtype(rpg.get("cpu_dtype"), path),
+        mask_refine=_mask_refine(rpg.get("mask_refine"), path),
     )
+
+
+def _mask_refine(value: Any, path: Path) -> str:
+    v = "none" if value is None else str(value)
+    if v not in ("none", "cameras", "carve"):
+        raise WeightsError(f"{path}: rpg.mask_refine must be none, cameras or carve, got {value!r}")
+    return v
 
 
 def _points_from(value: Any, path: Path) -> str:

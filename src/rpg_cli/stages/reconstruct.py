@@ -51,7 +51,7 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
             own["view_files"] = [Path(f).name for f in p.images]
         return own
     own: dict[str, Any] = {"points_from": p.points_from, "conf_drop_percentile": p.conf_drop_percentile}
-    if p.mask_refine != "none" and not p.gt_points:
+    if p.mask_refine not in (None, "none") and not p.gt_points:
         own["mask_refine"] = p.mask_refine
         own["mask_refine_version"] = 1
     if p.gt_points:

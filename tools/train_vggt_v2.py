@@ -1,0 +1,496 @@
+"""Train CA-VGGT-tiny v2 (the exact `rpg_cli.models.vggt.VGGT`) on the shape world's renders.
+
+Data: `views_*.npz` shards of tools/make_world_data.py (`--views V --appearance`: the renders exactly as the
+pipeline's segment stage cuts them, depth in canonical units, K in the cut image's pixels, w2c canonical
+world) under `DATA/train` (training) and `DATA/val` (validation); shards are read as they appear. The
+images must have the preset's size (`make_world_data.py --recon-size 140` for the 140 px presets).
+Each step draws `--batch` shapes at the data cursor and, per batch, a view count in `--views` (1-6),
+the views of each shape drawn without replacement.
+
+Frame (method.md §4): per sample the world (points and cameras) is rotated about Y by rot_Y(-k·90°),
+k = round(φ₀ / 90°) of the first view's camera, so its azimuth lies in [-45°, 45°].
+Targets per foreground pixel: depth = camera z, point = the unprojected depth in that frame.
+Losses (VGGT's training/loss.py, default config): for depth and for points, the aleatoric term
+conf·‖err‖ − α·log(conf) (α = 0.2; its optimum is conf = α / err, so confidence tracks the error) +
+‖err‖, both over the foreground pixels with VGGT's outlier filter (values above the batch's 0.98
+quantile dropped), + the multi-scale gradient term (4 scales, L1 of the error's finite differences);
++ 5 × the camera loss: L1 of translation (1.0) + rotation compared as MATRICES (1.0: q and −q are one
+rotation) + field of view (0.5), over the camera head's 4 iterations weighted 0.6^(3−i), averaged.
+bf16 autocast over the network with fp32 master weights (the heads run in fp32 inside the model);
+`--fp32` to compare. Schedule by step (tools/train_common.py: warm-up + cosine).
+
+Resumable: `checkpoints/vggt_v2-<size>/ckpt.pt` (model, AdamW with bf16 moments, step, schedule total,
+data cursor, RNG states; < 50 MB for every preset) + curve.json/png; `--minutes` bounds this sitting,
+SIGTERM/SIGINT saves and exits. Every `--val-every` steps: validation on the first `--val-shapes` val
+shapes, 4 fixed views each (0, 3, 6, 9): `val` = ½ (point-head error + depth × predicted-camera error),
+mean Euclidean distance to the GT points over foreground pixels, canonical units, no alignment (the
+frame the VAE encodes in); also depth L1, median absolute / relative rotation error (°) and the mean
+Spearman ρ between confidence and −error. The best weights by `val` go to runs/vggt_v2-<size>/best.pt
+({config with its rpg block, state_dict, meta}); `python tools/ship_tiny.py vggt runs/vggt_v2-<size>/best.pt`
+ships them in the official layout.
+
+`--init-from DIR|FILE` (fresh runs only): copy every tensor whose name and shape match from a VGGT-layout
+folder (e.g. the shipped v1 weights, src/rpg_cli/weights/rpg-tiny/ca-vggt, which match preset `s`) or a
+.pt (best.pt / export.pt / ckpt.pt); the count is logged and recorded.
+
+Presets (parameters; shipped fp32 safetensors; s/step: batch 2 × 4 views, bf16 autocast, 1 thread, 90 s
+runs, measured on the shared 2-core machine at load average ~4, so ±30 %):
+    s     embed 64,  depth 4, 4 heads, 112 px, DPT 16 features   0.77 M   3.1 MB   0.30 s/step  (= v1's shapes)
+    m     embed 96,  depth 6, 4 heads, 112 px, DPT 32 features   2.36 M   9.5 MB   0.52 s/step
+    l     embed 128, depth 5, 4 heads, 112 px, DPT 32 features   3.52 M  14.1 MB   0.45 s/step
+    l140  as l at 140 px (10 × 10 patches)                       3.52 M  14.1 MB   0.67 s/step
+With 1-6 views per batch (the default) the means were 0.33 / 0.52 / 0.47 / 0.67 s/step. fp32 (`--fp32`) runs
+l at the same speed (0.46 s/step): at these widths the step is not bound by matrix products.
+Memory: 0.63 MB per training shape held (10 views at 112 px: RGB uint8 + depth float16), ×1.56 at 140 px.
+
+Usage: python tools/make_world_data.py --split train --count 4000 --views 10 --appearance --out runs/world
+       python tools/make_world_data.py --split val --count 110 --views 10 --appearance --out runs/world
+       python tools/train_vggt_v2.py --size l --minutes 150 --total-steps 30000 --threads 2 --data runs/world
+       (the same command resumes; `--init-from src/rpg_cli/weights/rpg-tiny/ca-vggt` with `--size s`)
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import tiny_common as C  # noqa: E402
+import train_common as T  # noqa: E402
+from rpg_cli.geometry.cameras import camera_centers, canonical_yaw_k, rot_y_quarter, transform_cameras  # noqa: E402
+from rpg_cli.models.vggt.pose_enc import extri_intri_to_pose_encoding, quat_to_mat  # noqa: E402
+from rpg_cli.models.vggt.vggt import VGGT  # noqa: E402
+
+ALPHA = 0.2
+VALID_RANGE = 0.98
+CAMERA_WEIGHT = 5.0
+VAL_VIEWS = (0, 3, 6, 9)
+
+
+def preset_config(embed: int, depth: int, heads: int, img: int, features: int, out_channels: list[int],
+                  layers: list[int]) -> dict:
+    """A `config.json` for `VGGT.from_config` (the shipped v1 layout, scaled)."""
+    dpt = {"dim_in": 2 * embed, "patch_size": 14, "features": features, "out_channels": out_channels,
+           "intermediate_layer_idx": layers, "pos_embed": True, "feature_only": False, "down_ratio": 1,
+           "conf_activation": "expp1"}
+    return {
+        "img_size": img, "patch_size": 14, "embed_dim": embed,
+        "enable_camera": True, "enable_depth": True, "enable_point": True, "enable_track": False,
+        "aggregator": {"img_size": img, "patch_size": 14, "embed_dim": embed, "depth": depth, "num_heads": heads,
+                       "mlp_ratio": 4.0, "num_register_tokens": 4, "qkv_bias": True, "proj_bias": True,
+                       "ffn_bias": True, "patch_embed": "conv", "aa_order": ["frame", "global"],
+                       "aa_block_size": 1, "qk_norm": True, "rope_freq": 100, "init_values": 0.01},
+        "camera_head": {"dim_in": 2 * embed, "trunk_depth": 1, "pose_encoding_type": "absT_quaR_FoV",
+                        "num_heads": heads, "mlp_ratio": 2, "init_values": 0.01, "trans_act": "linear",
+                        "quat_act": "linear", "fl_act": "relu"},
+        "point_head": {**dpt, "output_dim": 4, "activation": "inv_log"},
+        "depth_head": {**dpt, "output_dim": 2, "activation": "exp"},
+        "rpg": {"kind": "ca-vggt", "max_views": 8, "image_size": img, "preprocess_mode": "object"},
+    }
+
+
+PRESETS: dict[str, dict] = {
+    "s": preset_config(64, 4, 4, 112, 16, [8, 16, 24, 32], [0, 1, 2, 3]),  # = the shipped v1 shapes
+    "m": preset_config(96, 6, 4, 112, 32, [16, 32, 48, 64], [1, 2, 4, 5]),
+    "l": preset_config(128, 5, 4, 112, 32, [16, 32, 64, 96], [1, 2, 3, 4]),  # depth 6 would ship 15.7 MB
+    "l140": preset_config(128, 5, 4, 140, 32, [16, 32, 64, 96], [1, 2, 3, 4]),
+}
+
+
+# ----------------------------------------------------------------------------------------------- data
+
+
+class WorldViews:
+    """The `views_*.npz` shards of one split in memory, in plan-item order: rgb [N, V, H, W, 3] uint8,
+    depth [N, V, H, W] float16 (0 = background), K [N, V, 3, 3], w2c [N, V, 4, 4] (canonical world)."""
+
+    KEYS = ("rgb", "depth", "K", "w2c", "item")
+
+    def __init__(self, root: Path, split: str) -> None:
+        self.dir = root / split
+        self.files: list[Path] = []
+        self.parts: dict[str, list[np.ndarray]] = {k: [] for k in self.KEYS}
+        self.families: list[np.ndarray] = []
+        self.cat: dict[str, np.ndarray] = {}
+        self.refresh()
+
+    def refresh(self) -> int:
+        new = sorted(p for p in self.dir.glob("views_*.npz") if p not in self.files)
+        for p in new:
+            try:
+                with np.load(p) as d:
+                    arrays = {"rgb": np.ascontiguousarray(d["rgba"][..., :3]), "depth": d["depth"],
+                              "K": d["K"].astype(np.float32), "w2c": d["w2c"].astype(np.float32),
+                              "item": d["item"]}
+                    fam = d["family"]
+            except Exception:  # a shard being written
+                continue
+            self.files.append(p)
+            for k in self.KEYS:
+                self.parts[k].append(arrays[k])
+            self.families.append(fam)
+        if new and self.parts["item"]:
+            order = np.argsort(np.concatenate(self.parts["item"]), kind="stable")
+            self.cat = {k: np.concatenate(v)[order] for k, v in self.parts.items()}
+            self.cat["family"] = np.concatenate(self.families)[order]
+        return len(self)
+
+    def __len__(self) -> int:
+        return int(self.cat["item"].shape[0]) if self.cat else 0
+
+    @property
+    def image_size(self) -> int:
+        return int(self.cat["rgb"].shape[2])
+
+    @property
+    def views(self) -> int:
+        return int(self.cat["rgb"].shape[1])
+
+
+def canonical_views(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, w2c: np.ndarray) -> dict[str, torch.Tensor]:
+    """One shape's views `[S, H, W, 3]` uint8, `[S, H, W]`, `[S, 3, 3]`, `[S, 4, 4]` (canonical world) ->
+    images [S, 3, H, W] in [0, 1], depth [S, H, W], points [S, H, W, 3], valid [S, H, W], pose [S, 9],
+    w2c [S, 4, 4], K [S, 3, 3], all in the relative canonical frame of view 0 (method.md §4)."""
+    w2c_t = torch.from_numpy(w2c).float()
+    k = canonical_yaw_k(camera_centers(w2c_t[0]))
+    yaw = torch.eye(4)
+    yaw[:3, :3] = rot_y_quarter(-k)
+    w2c_c = transform_cameras(w2c_t, yaw).float()
+    d = torch.from_numpy(depth.astype(np.float32))
+    Kt = torch.from_numpy(K).float()
+    H, W = d.shape[1:]
+    vv, uu = torch.meshgrid(torch.arange(H) + 0.5, torch.arange(W) + 0.5, indexing="ij")
+    pix = torch.stack([uu, vv, torch.ones_like(uu)], -1)
+    cam = torch.einsum("sij,hwj->shwi", torch.linalg.inv(Kt), pix) * d[..., None]
+    R, t = w2c_c[:, :3, :3], w2c_c[:, :3, 3]
+    world = torch.einsum("sji,shwj->shwi", R, cam - t[:, None, None, :])
+    pose = extri_intri_to_pose_encoding(w2c_c[None, :, :3], Kt[None], (H, W))[0]
+    img = torch.from_numpy(rgb).float().div_(255.0).permute(0, 3, 1, 2).contiguous()
+    return dict(images=img, depth=d, points=world, valid=d > 0, pose=pose, w2c=w2c_c, K=Kt)
+
+
+def make_batch(D: dict, ids: np.ndarray, n_views: int, rng: np.random.Generator | None,
+               view_ids: tuple[int, ...] | None = None) -> dict[str, torch.Tensor]:
+    """Shapes `ids`, each with `n_views` views drawn by `rng` (or the fixed `view_ids`) -> stacked batch."""
+    items = []
+    for i in ids:
+        vs = np.asarray(view_ids) if view_ids is not None else rng.choice(D["rgb"].shape[1], n_views, replace=False)
+        items.append(canonical_views(D["rgb"][i, vs], D["depth"][i, vs], D["K"][i, vs], D["w2c"][i, vs]))
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+# ---------------------------------------------------------------------------------------------- losses
+
+
+def _quantile_filter(x: torch.Tensor, q: float = VALID_RANGE, min_elements: int = 1000, hard_max: float = 100.0):
+    """VGGT's outlier filter: clamp at `hard_max`, keep the values below the `q` quantile (when enough remain)."""
+    if x.numel() <= min_elements:
+        return x
+    x = x.clamp(max=hard_max)
+    k = int(round(q * (x.numel() - 1))) + 1
+    thr = torch.kthvalue(x.detach().reshape(-1), k).values
+    keep = x < thr
+    return x[keep] if int(keep.sum()) > min_elements else x
+
+
+def gradient_loss(diff: torch.Tensor, valid: torch.Tensor, scales: int = 4) -> torch.Tensor:
+    """VGGT's "grad" term: L1 of the finite differences of the error map `diff [N, H, W, C]` between
+    neighbouring valid pixels, per scale (every 2^s-th pixel), normalised by the valid count, mean over scales."""
+    total = diff.new_zeros(())
+    for s in range(scales):
+        step = 2 ** s
+        d = diff[:, ::step, ::step]
+        m = valid[:, ::step, ::step, None].to(d.dtype)
+        d = d * m
+        gx = (d[:, :, 1:] - d[:, :, :-1]).abs() * (m[:, :, 1:] * m[:, :, :-1])
+        gy = (d[:, 1:] - d[:, :-1]).abs() * (m[:, 1:] * m[:, :-1])
+        n = m.sum() * d.shape[-1]
+        if n > 0:
+            total = total + (gx.clamp(max=100).sum() + gy.clamp(max=100).sum()) / n
+    return total / scales
+
+
+def regression_terms(pred: torch.Tensor, gt: torch.Tensor, conf: torch.Tensor, valid: torch.Tensor,
+                     alpha: float = ALPHA) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """pred, gt `[B, S, H, W, C]`, conf, valid `[B, S, H, W]` -> (aleatoric term, plain error term,
+    gradient term, per-pixel error `[B, S, H, W]`), as VGGT's `regression_loss`."""
+    err = (pred - gt).norm(dim=-1)
+    e, c = err[valid], conf[valid]
+    if e.numel() == 0:
+        z = pred.sum() * 0
+        return z, z, z, err
+    l_conf = _quantile_filter(c * e - alpha * torch.log(c)).mean()
+    l_reg = _quantile_filter(e).mean()
+    b, s, h, w, ch = pred.shape
+    l_grad = gradient_loss((pred - gt).reshape(b * s, h, w, ch), valid.reshape(b * s, h, w))
+    return l_conf, l_reg, l_grad, err
+
+
+def rotation_matrices(pose: torch.Tensor) -> torch.Tensor:
+    return quat_to_mat(F.normalize(pose[..., 3:7], dim=-1, eps=1e-6))
+
+
+def camera_loss(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(translation L1, rotation-matrix L1, FoV L1) means of one iteration's encoding `[B, S, 9]`."""
+    l_t = (pred[..., :3] - target[..., :3]).abs().clamp(max=100).mean()
+    l_r = (rotation_matrices(pred) - quat_to_mat(target[..., 3:7])).abs().mean()
+    l_f = (pred[..., 7:] - target[..., 7:]).abs().mean()
+    return l_t, l_r, l_f
+
+
+def depth_route_points(out: dict, b: dict) -> torch.Tensor:
+    """World points `[B, S, H, W, 3]` of the predicted depth × the predicted cameras (rotation, translation,
+    focal from the encoding; principal point of the cut image, as the data's K has it)."""
+    pose = out["pose_enc"].detach().float()
+    R = rotation_matrices(pose)
+    t = pose[..., :3]
+    H, W = b["depth"].shape[-2:]
+    fy = (H / 2) / torch.tan(pose[..., 7].clamp(min=1e-3) / 2)
+    fx = (W / 2) / torch.tan(pose[..., 8].clamp(min=1e-3) / 2)
+    cx, cy = b["K"][..., 0, 2], b["K"][..., 1, 2]
+    vv, uu = torch.meshgrid(torch.arange(H) + 0.5, torch.arange(W) + 0.5, indexing="ij")
+    d = out["depth"].detach()[..., 0].float()
+    x = (uu - cx[..., None, None]) / fx[..., None, None] * d
+    y = (vv - cy[..., None, None]) / fy[..., None, None] * d
+    cam = torch.stack([x, y, d], -1)
+    return torch.einsum("bsji,bshwj->bshwi", R, cam - t[:, :, None, None, :])
+
+
+def rotation_angles_deg(R_pred: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle between rotations `[..., 3, 3]` -> `[...]` degrees."""
+    r = R_pred @ R_gt.transpose(-1, -2)
+    cos = ((r.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    return torch.rad2deg(torch.acos(cos))
+
+
+def relative_angles_deg(R_pred: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:
+    """Rotations `[S, 3, 3]` -> angles `[S(S-1)/2]` between predicted and GT relative rotations R_i R_jᵀ."""
+    i, j = torch.triu_indices(R_pred.shape[0], R_pred.shape[0], 1)
+    rel_p = R_pred[i] @ R_pred[j].transpose(-1, -2)
+    rel_g = R_gt[i] @ R_gt[j].transpose(-1, -2)
+    return rotation_angles_deg(rel_p, rel_g)
+
+
+def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Spearman rank correlation of two 1-D tensors (ties broken by order; continuous values)."""
+    if a.numel() < 3:
+        return float("nan")
+    ra = torch.empty_like(a, dtype=torch.float64)
+    rb = torch.empty_like(b, dtype=torch.float64)
+    ra[a.argsort()] = torch.arange(a.numel(), dtype=torch.float64)
+    rb[b.argsort()] = torch.arange(b.numel(), dtype=torch.float64)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    den = float(ra.norm() * rb.norm())
+    return float((ra * rb).sum() / den) if den > 0 else float("nan")
+
+
+def forward_losses(model: VGGT, b: dict, bf16: bool) -> tuple[dict, dict]:
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        out = model(b["images"])
+    valid = b["valid"]
+    dc, dr, dg, _ = regression_terms(out["depth"].float(), b["depth"][..., None], out["depth_conf"].float(), valid)
+    pc, pr, pg, p_err = regression_terms(out["world_points"].float(), b["points"], out["world_points_conf"].float(),
+                                         valid)
+    its = out["pose_enc_list"]
+    n = len(its)
+    lt = lr = lf = 0.0
+    for i, p in enumerate(its):
+        w = 0.6 ** (n - 1 - i)
+        t_, r_, f_ = camera_loss(p.float(), b["pose"])
+        lt, lr, lf = lt + w * t_, lr + w * r_, lf + w * f_
+    l_cam = (lt + lr + 0.5 * lf) / n
+    total = dc + dr + dg + pc + pr + pg + CAMERA_WEIGHT * l_cam
+    L = dict(total=total, depth_conf=dc, depth_reg=dr, depth_grad=dg, point_conf=pc, point_reg=pr, point_grad=pg,
+             camera=l_cam, cam_t=lt / n, cam_r=lr / n, cam_fov=lf / n)
+    return L, out
+
+
+@torch.no_grad()
+def geometry_metrics(out: dict, b: dict) -> dict[str, float]:
+    """Mean errors over the batch's foreground pixels (canonical units) and rotation errors (degrees)."""
+    valid = b["valid"]
+    n = valid.sum().clamp(min=1)
+    p_err = (out["world_points"].float() - b["points"]).norm(dim=-1)
+    dc_err = (depth_route_points(out, b) - b["points"]).norm(dim=-1)
+    d_err = (out["depth"][..., 0].float() - b["depth"]).abs()
+    R_p, R_g = rotation_matrices(out["pose_enc"].float()), b["w2c"][..., :3, :3]
+    return dict(point_err=float((p_err * valid).sum() / n), depthcam_err=float((dc_err * valid).sum() / n),
+                depth_l1=float((d_err * valid).sum() / n),
+                rot_err_deg=float(rotation_angles_deg(R_p, R_g).median()))
+
+
+@torch.no_grad()
+def validate(model: VGGT, val: WorldViews, n: int, bf16: bool) -> dict[str, float]:
+    """The val metrics (module doc) on the first `n` val shapes, views VAL_VIEWS, one shape at a time."""
+    model.eval()
+    rows: list[dict[str, float]] = []
+    views = tuple(v for v in VAL_VIEWS if v < val.views)
+    for i in range(min(n, len(val))):
+        b = make_batch(val.cat, np.array([i]), len(views), None, view_ids=views)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = model(b["images"])
+        m = geometry_metrics(out, b)
+        R_p, R_g = rotation_matrices(out["pose_enc"][0].float()), b["w2c"][0, :, :3, :3]
+        m["rel_rot_err_deg"] = float(relative_angles_deg(R_p, R_g).median()) if len(views) > 1 else 0.0
+        valid = b["valid"][0]
+        p_err = (out["world_points"][0].float() - b["points"][0]).norm(dim=-1)[valid]
+        d_err = (depth_route_points(out, b)[0] - b["points"][0]).norm(dim=-1)[valid]
+        m["conf_rho_point"] = spearman(out["world_points_conf"][0].float()[valid], -p_err)
+        m["conf_rho_depth"] = spearman(out["depth_conf"][0].float()[valid], -d_err)
+        rows.append(m)
+    model.train()
+    res = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+    res["val"] = 0.5 * (res["point_err"] + res["depthcam_err"])
+    return res
+
+
+# ---------------------------------------------------------------------------------------------- weights
+
+
+def init_from(model: VGGT, path: Path) -> tuple[int, int]:
+    """Copy the tensors of `path` (VGGT-layout folder, or a .pt holding `state_dict` / `model`) whose name
+    and shape match into `model` -> (copied, total model tensors). SystemExit when none match."""
+    if path.is_dir():
+        from rpg_cli.models.vggt.vggt import find_weight_file, load_state_dict_file
+
+        sd = load_state_dict_file(find_weight_file(path))
+    else:
+        ck = torch.load(path, weights_only=False, map_location="cpu")
+        sd = ck.get("state_dict") or ck.get("model") or ck
+    own = model.state_dict()
+    match = {k: v.float() for k, v in sd.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
+    if not match:
+        raise SystemExit(f"--init-from {path}: no tensor matches this preset's shapes")
+    model.load_state_dict(match, strict=False)
+    return len(match), len(own)
+
+
+def parse_views(spec: str) -> tuple[int, int]:
+    lo, _, hi = spec.partition("-")
+    lo_i, hi_i = int(lo), int(hi or lo)
+    if not 1 <= lo_i <= hi_i <= 8:
+        raise SystemExit(f"--views: want A-B with 1 <= A <= B <= 8, got {spec!r}")
+    return lo_i, hi_i
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", choices=sorted(PRESETS), default="m")
+    ap.add_argument("--minutes", type=float, default=30.0, help="wall time of this sitting")
+    ap.add_argument("--total-steps", type=int, default=30000, help="schedule length (kept from the checkpoint)")
+    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--views", default="1-6", help="views per sample, drawn per batch (A-B)")
+    ap.add_argument("--lr", type=float, default=4e-4)
+    ap.add_argument("--warmup", type=int, default=500)
+    ap.add_argument("--weight-decay", type=float, default=0.01)
+    ap.add_argument("--val-every", type=int, default=250)
+    ap.add_argument("--val-shapes", type=int, default=55)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    ap.add_argument("--data", type=Path, default=C.RUNS / "world")
+    ap.add_argument("--run", type=Path, default=None, help="checkpoint folder (default checkpoints/vggt_v2-<size>)")
+    ap.add_argument("--export", type=Path, default=None, help="best.pt and train.log folder (default runs/<run name>)")
+    ap.add_argument("--init-from", type=Path, default=None, help="VGGT folder or .pt: tensors with matching shapes")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--log-every", type=int, default=25)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    vmin, vmax = parse_views(a.views)
+    run = a.run or T.CHECKPOINTS / f"vggt_v2-{a.size}"
+    export_dir = a.export or C.RUNS / run.name
+    export_dir.mkdir(parents=True, exist_ok=True)
+    log = export_dir / "train.log"
+    config = copy.deepcopy(PRESETS[a.size])
+    model = VGGT.from_config(config)
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=a.weight_decay)
+    np_rng = np.random.default_rng(a.seed)
+    ckpt = run / "ckpt.pt"
+    if ckpt.exists():
+        st = T.load_checkpoint(ckpt, model, opt, np_rng)
+        C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
+    else:
+        st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
+                                                   "init_from": str(a.init_from) if a.init_from else None})
+        if a.init_from is not None:
+            got, total = init_from(model, a.init_from)
+            st.args["init_tensors"] = f"{got}/{total}"
+            C.log(log, f"initialised {got}/{total} tensors from {a.init_from}")
+    data, val = WorldViews(a.data, "train"), WorldViews(a.data, "val")
+    while len(data) < a.batch:
+        C.log(log, f"waiting for views_*.npz under {data.dir}")
+        time.sleep(20)
+        data.refresh()
+    img = config["img_size"]
+    for name, d in (("train", data), ("val", val)):
+        if len(d) and d.image_size != img:
+            raise SystemExit(f"{d.dir}: images are {d.image_size} px, preset {a.size} needs {img} px "
+                             f"(make_world_data.py --recon-size {img} into another --out)")
+    cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(data), seed=a.seed)
+    n_params = sum(p.numel() for p in model.parameters())
+    C.log(log, f"size {a.size}: {n_params / 1e6:.2f} M parameters, {len(data)} train / {len(val)} val shapes, "
+               f"{data.views} views each, bf16 {not a.fp32}")
+    stop, timer = T.StopFlag(), T.Timer(a.minutes * 60, st.elapsed)
+    ema, t_mark, s_mark = None, time.time(), st.step
+
+    def checkpoint() -> None:
+        st.elapsed, st.cursor = timer.elapsed(), cursor.state()
+        T.save_checkpoint(ckpt, model, opt, st, np_rng)
+        T.write_json(run / "curve.json", st.history)
+        T.draw_curve(st.history, run / "curve.png",
+                     f"CA-VGGT v2-{a.size}: 1/2 (point-head + depth x camera) error, canonical units")
+
+    while st.step < st.total and not stop.stop and not timer.over():
+        if st.step % 200 == 0 and data.refresh() != cursor.n:  # new shards join from the next epoch
+            cursor.n = len(data)
+        for g in opt.param_groups:
+            g["lr"] = T.lr_at_step(st.step, st.total, a.lr, warmup=a.warmup)
+        nv = int(np_rng.integers(vmin, vmax + 1))
+        b = make_batch(data.cat, cursor.take(a.batch), nv, np_rng)
+        L, out = forward_losses(model, b, not a.fp32)
+        opt.zero_grad(set_to_none=True)
+        L["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        st.step += 1
+        m = geometry_metrics(out, b)
+        cur = 0.5 * (m["point_err"] + m["depthcam_err"])
+        ema = cur if ema is None else 0.98 * ema + 0.02 * cur
+        if st.step % a.log_every == 0:
+            sps = (time.time() - t_mark) / max(st.step - s_mark, 1)
+            t_mark, s_mark = time.time(), st.step
+            C.log(log, f"step {st.step} views {nv} total {L['total'].item():.4f} err ema {ema:.4f} "
+                       f"point {m['point_err']:.4f} depthcam {m['depthcam_err']:.4f} depth {m['depth_l1']:.4f} "
+                       f"rot {m['rot_err_deg']:.1f} cam {L['camera'].item():.4f} lr {opt.param_groups[0]['lr']:.2e} "
+                       f"{sps:.2f} s/step {timer.elapsed():.0f}s")
+        if st.step % a.val_every == 0 or st.step == st.total:
+            entry = {"step": st.step, "wall_s": round(timer.elapsed(), 1), "train": ema}
+            if len(val):
+                v = validate(model, val, a.val_shapes, not a.fp32)
+                entry.update({k if k == "val" else f"val_{k}": x for k, x in v.items()})
+                if v["val"] < st.best_val:
+                    st.best_val, st.best_step = v["val"], st.step
+                    T.atomic_save({"config": config, "state_dict": model.state_dict(),
+                                   "meta": {"step": st.step, "elapsed": timer.elapsed(), "loss_ema": ema,
+                                            "shapes": len(data), "val": v, "size": a.size, "bf16": not a.fp32,
+                                            "views_per_sample": a.views, "init_from": st.args.get("init_from")}},
+                                  export_dir / "best.pt")
+            st.history.append(entry)
+            C.log(log, f"eval {entry}")
+            checkpoint()
+    checkpoint()
+    C.log(log, f"stopped at step {st.step} ({'signal' if stop.stop else 'time' if timer.over() else 'done'}), "
+               f"best val {st.best_val:.4f} at step {st.best_step}")
+
+
+if __name__ == "__main__":
+    main()
