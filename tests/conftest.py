@@ -34,6 +34,20 @@ def _shared() -> Path:
 
 
 SHARED = _shared()
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+
+
+def load_tool(name: str):
+    """A script of tools/ (not a package) imported as a module, for testing its functions."""
+    import importlib.util
+    import sys
+
+    if str(TOOLS) not in sys.path:  # tools import their siblings (tiny_common, train_common)
+        sys.path.insert(0, str(TOOLS))
+    spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 REAL = SHARED / "data" / "real"
 GOLDEN = SHARED / "reference" / "golden"
 

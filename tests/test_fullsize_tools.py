@@ -4,7 +4,6 @@ the tiny checkpoints loading through rpg's loaders, and the CUDA check script's 
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import shutil
 import subprocess
@@ -14,16 +13,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import SHARED
+from conftest import SHARED, TOOLS, load_tool
 
-TOOLS = Path(__file__).resolve().parents[1] / "tools"
-
-
-def _tool(name: str):
-    spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+_tool = load_tool
 
 
 mk = _tool("make_fullsize_checkpoints")

@@ -184,6 +184,46 @@ def draw_curve(history: list[dict], path: Path, title: str, keys: tuple[str, ...
     img.save(path)
 
 
+class ShardSet:
+    """The `<kind>_*.npz` shards of one split (tools/make_world_data.py) in memory, in plan-item order.
+
+    `cat[key]` holds every loaded item stacked on axis 0; `refresh()` picks up shards written since
+    (a shard still being written is skipped until it is complete). Subclasses say which arrays to keep
+    and how (`arrays(npz) -> dict`); every dict must include `item`.
+    """
+
+    kind = "geo"
+
+    def __init__(self, root: Path, split: str) -> None:
+        self.dir = Path(root) / split
+        self.files: list[Path] = []
+        self.parts: dict[str, list[np.ndarray]] = {}
+        self.cat: dict[str, np.ndarray] = {}
+        self.refresh()
+
+    def arrays(self, npz) -> dict[str, np.ndarray]:
+        return {k: npz[k] for k in npz.files}
+
+    def refresh(self) -> int:
+        new = sorted(p for p in self.dir.glob(f"{self.kind}_*.npz") if p not in self.files)
+        for p in new:
+            try:
+                with np.load(p) as d:
+                    arrays = self.arrays(d)
+            except Exception:  # a shard being written
+                continue
+            self.files.append(p)
+            for k, v in arrays.items():
+                self.parts.setdefault(k, []).append(v)
+        if new and self.parts.get("item"):
+            order = np.argsort(np.concatenate(self.parts["item"]), kind="stable")
+            self.cat = {k: np.concatenate(v)[order] for k, v in self.parts.items()}
+        return len(self)
+
+    def __len__(self) -> int:
+        return int(self.cat["item"].shape[0]) if self.cat else 0
+
+
 class Timer:
     def __init__(self, budget_s: float, already: float = 0.0) -> None:
         self.t0 = time.time() - already

@@ -50,38 +50,21 @@ SIZES: dict[str, dict] = {
 KEEP_SURFACE, KEEP_VOLUME = 8192, 4096  # samples per shape kept in memory
 
 
-class WorldGeo:
-    """The geo shards of one split in memory (float16, subsampled to KEEP), in plan-item order."""
+class WorldGeo(T.ShardSet):
+    """The geo shards of one split in memory (float16, subsampled to KEEP_*), in plan-item order."""
 
-    def __init__(self, root: Path, split: str) -> None:
-        self.dir = root / split
-        self.files: list[Path] = []
-        self.parts: dict[str, list[np.ndarray]] = {}
-        self.cat: dict[str, np.ndarray] = {}
-        self.refresh()
+    kind = "geo"
 
-    def refresh(self) -> int:
-        new = sorted(p for p in self.dir.glob("geo_*.npz") if p not in self.files)
-        for p in new:
-            try:
-                d = np.load(p)
-                arrays = {k: d[k] for k in d.files}
-            except Exception:  # being written
-                continue
-            self.files.append(p)
-            for k, v in arrays.items():
-                if k in ("surf", "near", "near_sdf"):  # every other sample: near[j] stays the jitter of surf[j]
-                    v = v[:, :: max(1, v.shape[1] // KEEP_SURFACE)]  # and both noise levels are kept
-                elif k in ("vol", "vol_sdf"):
-                    v = v[:, :KEEP_VOLUME]
-                self.parts.setdefault(k, []).append(v)
-        if new:
-            order = np.argsort(np.concatenate(self.parts["item"]), kind="stable")
-            self.cat = {k: np.concatenate(v)[order] for k, v in self.parts.items()}
-        return len(self)
-
-    def __len__(self) -> int:
-        return int(self.cat["item"].shape[0]) if self.cat else 0
+    def arrays(self, npz) -> dict[str, np.ndarray]:
+        out = {}
+        for k in npz.files:
+            v = npz[k]
+            if k in ("surf", "near", "near_sdf"):  # every other sample: near[j] stays the jitter of surf[j]
+                v = v[:, :: max(1, v.shape[1] // KEEP_SURFACE)]  # and both noise levels are kept
+            elif k in ("vol", "vol_sdf"):
+                v = v[:, :KEEP_VOLUME]
+            out[k] = v
+        return out
 
 
 def make_batch(D: dict, ids: np.ndarray, rng: np.random.Generator, mode: str, n_sup: int, pc: int, T_: int):

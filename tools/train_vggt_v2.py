@@ -108,43 +108,16 @@ PRESETS: dict[str, dict] = {
 # ----------------------------------------------------------------------------------------------- data
 
 
-class WorldViews:
+class WorldViews(T.ShardSet):
     """The `views_*.npz` shards of one split in memory, in plan-item order: rgb [N, V, H, W, 3] uint8,
-    depth [N, V, H, W] float16 (0 = background), K [N, V, 3, 3], w2c [N, V, 4, 4] (canonical world)."""
+    depth [N, V, H, W] float16 (0 = background), K [N, V, 3, 3], w2c [N, V, 4, 4] (canonical world), family [N]."""
 
-    KEYS = ("rgb", "depth", "K", "w2c", "item")
+    kind = "views"
 
-    def __init__(self, root: Path, split: str) -> None:
-        self.dir = root / split
-        self.files: list[Path] = []
-        self.parts: dict[str, list[np.ndarray]] = {k: [] for k in self.KEYS}
-        self.families: list[np.ndarray] = []
-        self.cat: dict[str, np.ndarray] = {}
-        self.refresh()
-
-    def refresh(self) -> int:
-        new = sorted(p for p in self.dir.glob("views_*.npz") if p not in self.files)
-        for p in new:
-            try:
-                with np.load(p) as d:
-                    arrays = {"rgb": np.ascontiguousarray(d["rgba"][..., :3]), "depth": d["depth"],
-                              "K": d["K"].astype(np.float32), "w2c": d["w2c"].astype(np.float32),
-                              "item": d["item"]}
-                    fam = d["family"]
-            except Exception:  # a shard being written
-                continue
-            self.files.append(p)
-            for k in self.KEYS:
-                self.parts[k].append(arrays[k])
-            self.families.append(fam)
-        if new and self.parts["item"]:
-            order = np.argsort(np.concatenate(self.parts["item"]), kind="stable")
-            self.cat = {k: np.concatenate(v)[order] for k, v in self.parts.items()}
-            self.cat["family"] = np.concatenate(self.families)[order]
-        return len(self)
-
-    def __len__(self) -> int:
-        return int(self.cat["item"].shape[0]) if self.cat else 0
+    def arrays(self, d) -> dict[str, np.ndarray]:
+        return {"rgb": np.ascontiguousarray(d["rgba"][..., :3]), "depth": d["depth"],
+                "K": d["K"].astype(np.float32), "w2c": d["w2c"].astype(np.float32), "item": d["item"],
+                "family": d["family"]}
 
     @property
     def image_size(self) -> int:
