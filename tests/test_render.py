@@ -182,3 +182,6 @@ def test_cli_render_mesh_file_and_errors(tmp_path):
         assert r.exit_code == 2, (args, r.output)
         assert len(r.stderr.strip().splitlines()) == 1 and "error" in r.stderr
     assert not (tmp_path / "x" / "render_cond").exists()
+    # the message quotes the spec as typed (rich would turn ":chair:" into an emoji)
+    r = runner.invoke(app, ["render", "corpus:chair:x", "-o", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "corpus:chair:x" in r.stderr and "corpus:<family>:<seed>" in r.stderr, r.stderr

@@ -8,7 +8,7 @@ from __future__ import annotations
 from rich.console import Console
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-CONSOLE = Console(stderr=True, highlight=False)
+CONSOLE = Console(stderr=True, highlight=False, emoji=False)  # "corpus:chair:1" is text, not an emoji code
 
 
 def progress(transient: bool = True, disable: bool = False) -> Progress:

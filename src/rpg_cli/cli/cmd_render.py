@@ -42,7 +42,7 @@ def _load(spec: str):
 
         bits = spec.split(":")
         if len(bits) != 3 or not bits[2].lstrip("-").isdigit():
-            raise InputError(f"{spec}: a corpus object is written corpus:<category>:<seed>, e.g. corpus:chair:200001")
+            raise InputError(f"{spec}: a corpus object is written corpus:<family>:<seed>, e.g. corpus:chair:200001")
         shape = make_shape(bits[1], int(bits[2]))
         v, f = shape.mesh(128)
         return v.numpy(), f.numpy(), shape.vertex_colors(v).numpy(), f"corpus {bits[1]} seed {bits[2]}", shape

@@ -39,7 +39,7 @@ def split_of(seed: int) -> str | None:
 def make_shape(category: str, seed: int) -> Shape:
     """The procedural object (category, seed), normalised into the canonical cube (Y-up, longest side ±0.9999)."""
     if category not in BUILDERS:
-        raise InputError(f"category: unknown {category!r}; expected one of {', '.join(CATEGORIES)}")
+        raise InputError(f"family: unknown {category!r}; expected one of {', '.join(CATEGORIES)}")
     parts, glass = make_parts_and_hints(category, int(seed))
     return build_shape(category, int(seed), parts, glass_parts=glass)
 
