@@ -118,6 +118,14 @@ def save_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimiz
                  "np_rng": np_rng.bit_generator.state, "torch_rng": torch.get_rng_state()}, path)
 
 
+def save_run(run: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, state: RunState,
+             np_rng: np.random.Generator, title: str) -> None:
+    """The run folder's three files: ckpt.pt, curve.json and curve.png."""
+    save_checkpoint(run / "ckpt.pt", model, opt, state, np_rng)
+    write_json(run / "curve.json", state.history)
+    draw_curve(state.history, run / "curve.png", title)
+
+
 def load_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer,
                     np_rng: np.random.Generator) -> RunState:
     ck = torch.load(path, weights_only=False, map_location="cpu")

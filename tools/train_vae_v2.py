@@ -191,6 +191,7 @@ def main() -> None:
     opt = torch.optim.AdamW(vae.parameters(), lr=a.lr, weight_decay=0.0)
     np_rng = np.random.default_rng(a.seed)
     ckpt = run / "ckpt.pt"
+    title = f"ShapeVAE v2-{a.size}: L1 to clamp(10 sdf)"
     if ckpt.exists():
         st = T.load_checkpoint(ckpt, vae, opt, np_rng)
         C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
@@ -239,13 +240,9 @@ def main() -> None:
             st.history.append(entry)
             C.log(log, f"eval {entry}")
             st.elapsed, st.cursor = timer.elapsed(), cursor.state()
-            T.save_checkpoint(ckpt, vae, opt, st, np_rng)
-            T.write_json(run / "curve.json", st.history)
-            T.draw_curve(st.history, run / "curve.png", f"ShapeVAE v2-{a.size}: L1 to clamp(10 sdf)")
+            T.save_run(run, vae, opt, st, np_rng, title)
     st.elapsed, st.cursor = timer.elapsed(), cursor.state()
-    T.save_checkpoint(ckpt, vae, opt, st, np_rng)
-    T.write_json(run / "curve.json", st.history)
-    T.draw_curve(st.history, run / "curve.png", f"ShapeVAE v2-{a.size}: L1 to clamp(10 sdf)")
+    T.save_run(run, vae, opt, st, np_rng, title)
     C.log(log, f"stopped at step {st.step} ({'signal' if stop.stop else 'time' if timer.over() else 'done'}), "
                f"best val {st.best_val:.4f} at step {st.best_step}")
 

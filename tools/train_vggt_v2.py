@@ -417,10 +417,8 @@ def main() -> None:
 
     def checkpoint() -> None:
         st.elapsed, st.cursor = timer.elapsed(), cursor.state()
-        T.save_checkpoint(ckpt, model, opt, st, np_rng)
-        T.write_json(run / "curve.json", st.history)
-        T.draw_curve(st.history, run / "curve.png",
-                     f"CA-VGGT v2-{a.size}: 1/2 (point-head + depth x camera) error, canonical units")
+        T.save_run(run, model, opt, st, np_rng,
+                   f"CA-VGGT v2-{a.size}: 1/2 (point-head + depth x camera) error, canonical units")
 
     while st.step < st.total and not stop.stop and not timer.over():
         if st.step % 200 == 0 and data.refresh() != cursor.n:  # new shards join from the next epoch
