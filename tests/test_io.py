@@ -210,3 +210,23 @@ def test_mesh_errors(tmp_path: Path) -> None:
         save_mesh(tmp_path / "m.fbx", v, f)
     with pytest.raises(InputError, match="faces"):
         save_mesh(tmp_path / "m.ply", v, f + 100)
+
+
+def test_dataset_surface_npz(tmp_path: Path) -> None:
+    """A Hunyuan3D-2.1 `surface.npz` reads as its `random_surface` (xyz + unit normals), float32."""
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform(0, 1, (64, 3))
+    nrm = rng.normal(size=(64, 3)) * 0.98  # the sharp set's normals are not unit; random ones may round off
+    np.savez(tmp_path / "surface.npz", random_surface=np.concatenate([xyz, nrm], 1).astype(np.float16),
+             sharp_surface=np.zeros((8, 6), np.float16))
+    got = load_point_cloud(tmp_path / "surface.npz")
+    assert len(got) == 64 and got.points.dtype == np.float32
+    np.testing.assert_allclose(got.points, xyz.astype(np.float16), atol=0)
+    np.testing.assert_allclose(np.linalg.norm(got.normals, axis=1), 1.0, atol=1e-5)
+    np.savez(tmp_path / "bad.npz", random_surface=np.zeros((4, 3), np.float16))
+    with pytest.raises(InputError, match=r"bad.npz.*\[N, 6\]"):
+        load_point_cloud(tmp_path / "bad.npz")
+    real = _shared() / "data" / "real" / "1b81d3db" / "surface.npz"
+    if real.exists():  # the real cube: its [0, 1] box (the shell sits 0.008 outside)
+        pts = load_point_cloud(real).points
+        assert pts.shape[1] == 3 and -0.02 < pts.min() and pts.max() < 1.01

@@ -8,7 +8,9 @@ at their (seeded) initialisation and `rpg.dit_trained` is false. `ship_vggt()` n
 Both go through the loaders' `save_pretrained` and are re-read with `from_pretrained` as a check.
 Training metadata goes in the `rpg:` block of config.yaml / config.json; `training.json` beside each
 holds the same plus the eval figures written by tools/eval_tiny.py.
+`ship_shape_v2()` writes the v2 pair (tools/train_vae_v2.py and tools/train_dit_v2.py best exports).
 Usage: python tools/ship_tiny.py [shape|vggt|all]
+       python tools/ship_tiny.py shape-v2 runs/vae_v2-m/best.pt runs/dit_v2-m/best.pt [OUT]
 """
 
 from __future__ import annotations
@@ -97,6 +99,73 @@ def ship_shape() -> None:
     _merge_training_json(SHAPE_DIR / "hunyuan3d-dit-v2-1" / "training.json", "training", rpg["training"])
 
 
+def ship_shape_v2(vae_best: Path, dit_best: Path, out: Path = SHAPE_DIR, dtype: torch.dtype | None = None,
+                  rpg_extra: dict | None = None) -> Path:
+    """The v2 shape model (tools/train_vae_v2.py + tools/train_dit_v2.py best exports) in the official layout.
+
+    `out` is the Hunyuan3D-2.1 folder's parent (the shipped rpg-tiny by default; any folder for `--weights`
+    when benchmarking before shipping). The config's `rpg` block records the lineage of both networks;
+    `rpg_extra` adds measured pipeline defaults (cpu_dtype, guidance, decode_band).
+    """
+    from rpg_cli.models.hunyuan.conditioner import MultiViewConditioner
+    from rpg_cli.models.hunyuan.dit import ShapeDiT
+    from rpg_cli.models.hunyuan.loader import from_pretrained, make_config, save_pretrained
+    from rpg_cli.models.hunyuan.vae import ShapeVAE
+
+    vx = torch.load(vae_best, weights_only=False)
+    dx = torch.load(dit_best, weights_only=False)
+    if dx["meta"].get("vae_tag") and dx["meta"]["vae_tag"] != _tag(vae_best):
+        raise SystemExit(f"{dit_best} was trained on VAE {dx['meta']['vae_tag']}, not {vae_best} ({_tag(vae_best)})")
+    vae = ShapeVAE(**vx["params"])
+    vae.load_state_dict(vx["state_dict"])
+    dit = ShapeDiT(**dx["dit_params"])
+    dit.load_state_dict(dx["dit"])
+    cond = MultiViewConditioner(dx["dino_config"], multiview=True)
+    cond.load_state_dict(dx["conditioner"])
+    size = int(dx["image_size"])
+    vm, dm = vx["meta"], dx["meta"]
+    plan = json.loads((C.RUNS / "world" / "train" / "plan.json").read_text()) if (
+        C.RUNS / "world" / "train" / "plan.json").exists() else {}
+    rpg = {
+        **(rpg_extra or {}),
+        "multiview": True, "max_views": 4, "image_size": size,
+        "sdf_target": f"clamp({C.SDF_SCALE:g} * sdf, -1, 1), positive inside",
+        "dit_trained": True,
+        "training": {
+            "generation": "v2",
+            "corpus": "rpg_cli.corpus (shape world)", "data": "tools/make_world_data.py plan.json",
+            "families": plan.get("families"), "train_split": "train", "val_split": "val",
+            "test_split_never_trained": "test",
+            "vae": {"trainer": "tools/train_vae_v2.py", "size": vm.get("size"), "steps": int(vm["step"]),
+                    "wall_s": round(float(vm["wall_s"]), 1), "shapes": int(vm["shapes"]),
+                    "val_l1": {k: round(float(v), 5) for k, v in vm["val"].items()},
+                    "latent_std": round(float(vm["latent_std"]), 5), "bf16_autocast": bool(vm.get("bf16", True)),
+                    "loss": "L1 to clamp(10 sdf, -1, 1) + 1e-5 KL; full and 1-4-view partial clouds; "
+                            "half near-surface, half uniform volume supervision"},
+            "dit": {"trainer": "tools/train_dit_v2.py", "size": dm.get("size"), "steps": int(dm["step"]),
+                    "wall_s": round(float(dm["wall_s"]), 1), "shapes": int(dm["shapes"]),
+                    "val_mse": round(float(dm["val"]), 5), "views_per_sample": dm.get("views_per_sample"),
+                    "cond_dropout": dm.get("cond_dropout"), "bf16_autocast": bool(dm.get("bf16", True)),
+                    "vae_tag": dm.get("vae_tag")},
+            "renders": "tools/make_world_data.py --views --appearance: bench camera protocol, seeded appearance, "
+                       "112 px object crops; DINO inputs by the pipeline's preprocess_image (mask = depth > 0)",
+        },
+    }
+    cfg = make_config(dx["dit_params"], vx["params"], dx["dino_config"], rpg=rpg, image_size=size)
+    cfg["image_processor"]["params"] = {"size": size, "border_ratio": 0.15}
+    save_pretrained({"model": dit, "vae": vae, "conditioner": cond}, out, config=cfg, dtype=dtype)
+    m = from_pretrained(out)
+    assert m.multiview and m.vae is not None
+    _merge_training_json(out / "hunyuan3d-dit-v2-1" / "training.json", "training", rpg["training"])
+    return out
+
+
+def _tag(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+
+
 def ship_vggt(export: Path | None = None) -> None:
     from rpg_cli.models.vggt.vggt import VGGT, from_pretrained, save_pretrained
 
@@ -122,6 +191,9 @@ def ship_vggt(export: Path | None = None) -> None:
 
 if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "all"
+    if what == "shape-v2":  # ship_tiny.py shape-v2 VAE_BEST DIT_BEST [OUT]
+        ship_shape_v2(Path(sys.argv[2]), Path(sys.argv[3]), Path(sys.argv[4]) if len(sys.argv) > 4 else SHAPE_DIR)
+        sys.exit(0)
     if what in ("shape", "all"):
         ship_shape()
     vggt_export = Path(sys.argv[2]) if len(sys.argv) > 2 else C.RUNS / "vggt" / "export.pt"

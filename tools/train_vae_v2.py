@@ -166,6 +166,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--n-sup", type=int, default=4096)
     ap.add_argument("--lr", type=float, default=4e-4)
+    ap.add_argument("--warmup", type=int, default=200, help="linear warm-up steps (kept from the checkpoint)")
     ap.add_argument("--kl-weight", type=float, default=1e-5)
     ap.add_argument("--logvar-bias", type=float, default=-8.0)
     ap.add_argument("--val-every", type=int, default=250)
@@ -174,12 +175,13 @@ def main() -> None:
     ap.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     ap.add_argument("--data", type=Path, default=C.RUNS / "world")
     ap.add_argument("--run", type=Path, default=None, help="checkpoint folder (default checkpoints/vae_v2-<size>)")
+    ap.add_argument("--export", type=Path, default=None, help="best.pt and train.log folder (default runs/<run name>)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     run = a.run or T.CHECKPOINTS / f"vae_v2-{a.size}"
-    export_dir = C.RUNS / run.name
+    export_dir = a.export or C.RUNS / run.name
     log = export_dir / "train.log"
     export_dir.mkdir(parents=True, exist_ok=True)
     params = SIZES[a.size]
@@ -212,7 +214,7 @@ def main() -> None:
         if st.step % 200 == 0 and data.refresh() != cursor.n:  # more shards: the cursor covers them from the next epoch
             cursor.n = len(data)
         for g in opt.param_groups:
-            g["lr"] = T.lr_at_step(st.step, st.total, a.lr)
+            g["lr"] = T.lr_at_step(st.step, st.total, a.lr, st.args.get("warmup", 500))
         mode = np_rng.choice(["full", "partial_half", "partial_T"], p=[0.5, 0.35, 0.15])
         batch = make_batch(data.cat, cursor.take(a.batch), np_rng, mode, a.n_sup, pc, T_)
         loss, rec, kl, sign = forward_loss(vae, batch, a.kl_weight, True, not a.fp32)

@@ -3,7 +3,9 @@
 `PointCloud` holds points [N, 3] float32 and optional normals [N, 3], confidence [N] (>= 0, higher is
 more reliable) and colors [N, 3] (float32 in [0, 1]). PLY vertex properties read: x y z, nx ny nz,
 confidence (or conf), red green blue (uchar 0..255 or float 0..1). NPY: [N, 3] xyz, [N, 6] xyz+normal,
-[N, 7] xyz+normal+confidence. NPZ keys: points|xyz, normals, confidence|conf, colors.
+[N, 7] xyz+normal+confidence. NPZ keys: points|xyz, normals, confidence|conf, colors; or a Hunyuan3D-2.1
+dataset `surface.npz` (`random_surface` [N, 6] float16: xyz + normal in its [0, 1] box, which
+`rpg invert --normalize` maps into the canonical cube; `sharp_surface` is not read).
 """
 
 from __future__ import annotations
@@ -221,9 +223,18 @@ def _from_npz(path: Path) -> PointCloud:
             d = {k: z[k] for k in z.files}
     except (OSError, ValueError) as e:
         raise InputError(f"{path}: not a readable .npz file ({e})") from None
+    if "random_surface" in d and "points" not in d and "xyz" not in d:  # a Hunyuan3D-2.1 surface.npz
+        a = d["random_surface"]
+        if a.ndim != 2 or a.shape[1] != 6:
+            raise InputError(f"{path}: 'random_surface' must be [N, 6] (xyz + normal), got {list(a.shape)}")
+        a = a.astype(np.float32)
+        nrm = a[:, 3:6]
+        norm = np.linalg.norm(nrm, axis=1, keepdims=True)
+        return PointCloud(a[:, :3], np.where(norm > 0, nrm / np.maximum(norm, 1e-12), 0.0).astype(np.float32))
     key = "points" if "points" in d else "xyz" if "xyz" in d else None
     if key is None:
-        raise InputError(f"{path}: .npz needs a 'points' or 'xyz' array, has {sorted(d)}")
+        raise InputError(f"{path}: .npz needs a 'points' or 'xyz' array (or a dataset surface.npz's "
+                         f"'random_surface'), has {sorted(d)}")
     conf = d.get("confidence", d.get("conf"))
     return PointCloud(d[key], d.get("normals"), conf, d.get("colors"))
 

@@ -1,0 +1,157 @@
+"""Shape-model v2 tooling: tools/train_dit_v2.py (frame of the targets, resumable run, export) and
+tools/ship_tiny.py's v2 shipping into the official layout."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from conftest import TOOLS, load_tool
+
+td = load_tool("train_dit_v2")
+
+TINY_VAE = dict(td.C.VAE_PARAMS, num_latents=16, embed_dim=4, width=32, heads=2, num_decoder_layers=1, pc_size=256)
+
+
+def _look_at(center: np.ndarray) -> np.ndarray:
+    z = -center / np.linalg.norm(center)
+    x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    w = np.eye(4, dtype=np.float32)
+    w[:3, :3] = np.stack([x, y, z])
+    w[:3, 3] = -w[:3, :3] @ center
+    return w
+
+
+def _sphere_surface(n: int, rng: np.random.Generator, r: float = 0.7) -> np.ndarray:
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.concatenate([d * r, d], 1).astype(np.float16)
+
+
+def _write_data(root: Path, split: str, items: range, views: int = 4, size: int = 112) -> None:
+    rng = np.random.default_rng(items.start)
+    out = root / split
+    out.mkdir(parents=True)
+    n = len(items)
+    surf = np.stack([_sphere_surface(1024, rng) for _ in items])
+    np.savez(out / f"geo_{items.start:07d}.npz", surf=surf, item=np.arange(items.start, items.stop),
+             seed=np.arange(items.start, items.stop) + 100)
+    rgba = np.full((n, views, size, size, 4), 255, np.uint8)
+    depth = np.zeros((n, views, size, size), np.float16)
+    depth[..., 30:80, 35:75] = 3.0  # a foreground box: the crop follows it
+    rgba[..., 30:80, 35:75, :3] = 90
+    K = np.tile(np.array([[120.0, 0, 56], [0, 120.0, 56], [0, 0, 1]], np.float32), (n, views, 1, 1))
+    w2c = np.stack([[_look_at(np.array([3 * math.sin(a), 1.0, 3 * math.cos(a)]))
+                     for a in rng.uniform(0, 2 * math.pi, views)] for _ in items])
+    np.savez(out / f"views_{items.start:07d}.npz", rgba=rgba, depth=depth, K=K, w2c=w2c.astype(np.float32),
+             item=np.arange(items.start, items.stop), seed=np.arange(items.start, items.stop) + 100)
+
+
+def _tiny_vae(path: Path) -> None:
+    from rpg_cli.models.hunyuan.vae import ShapeVAE
+
+    torch.manual_seed(0)
+    vae = ShapeVAE(**TINY_VAE)
+    torch.save({"params": dict(TINY_VAE, scale_factor=0.5), "state_dict": vae.state_dict(),
+                "meta": {"step": 7, "val": {"full": 0.1, "partial_half": 0.2}, "latent_std": 2.0, "size": "test",
+                         "shapes": 3, "wall_s": 1.0, "bf16": True}}, path)
+
+
+def test_targets_are_the_latents_of_the_turn_that_puts_view_0_in_front():
+    """sample_condition picks latent turn j with R_j moving the first camera into canonical_yaw_k == 0,
+    and the rays are those of the cameras turned by R_j (so the shape and the cameras turn together)."""
+    from rpg_cli.geometry.cameras import camera_centers, canonical_yaw_k, rot_y_quarter, transform_cameras
+
+    views = {"imgs": np.zeros((1, 4, 3, 112, 112), np.float16), "item": np.array([5]),
+             "K": np.tile(np.array([[120.0, 0, 56], [0, 120.0, 56], [0, 0, 1]], np.float32), (1, 4, 1, 1))}
+    lat = {5: torch.arange(4, dtype=torch.float32)[:, None, None].expand(4, 2, 3).clone()}
+    for az in (10.0, 100.0, 190.0, 280.0):
+        a = math.radians(az)
+        cams = [_look_at(np.array([3 * math.sin(a + k), 0.5, 3 * math.cos(a + k)])) for k in (0.0, 1.0, 2.0, 3.0)]
+        views["w2c"] = np.stack(cams)[None]
+        rng = np.random.default_rng(0)
+        _, rays, target = td.sample_condition(views, np.array([0]), lat, 1, rng)
+        j = int(target[0, 0, 0])
+        rng = np.random.default_rng(0)  # the same view draw
+        vs = rng.permutation(np.sort(rng.choice(4, 1, replace=False)))
+        S = torch.eye(4)
+        S[:3, :3] = rot_y_quarter(j)
+        turned = transform_cameras(torch.from_numpy(views["w2c"][0, vs]), S)
+        assert canonical_yaw_k(camera_centers(turned[0])) == 0
+        from rpg_cli.geometry.plucker import patch_ray_embedding
+
+        expect = patch_ray_embedding(torch.from_numpy(views["K"][0, vs]), turned, 112, 112, 14)
+        torch.testing.assert_close(rays[0], expect)
+
+
+def test_dino_inputs_follow_the_rendered_mask_and_are_cached(tmp_path):
+    _write_data(tmp_path, "train", range(0, 2))
+    vs = td.WorldViews(tmp_path, "train")
+    assert vs.cat["imgs"].shape == (2, 4, 3, 112, 112) and vs.cat["imgs"].dtype == np.float16
+    # the 40 x 50 foreground box fills (1 - 0.15) of the crop's side: f scales by 112 / ceil(50 / 0.85)
+    side = math.ceil(50 / 0.85)
+    np.testing.assert_allclose(vs.cat["K"][0, 0, 0, 0], 120.0 * 112 / side, rtol=1e-5)
+    cache = tmp_path / "train" / "dino112_views_0000000.npz"
+    assert cache.is_file()
+    again = td.WorldViews(tmp_path, "train")
+    np.testing.assert_array_equal(again.cat["imgs"], vs.cat["imgs"])
+
+
+def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
+    data = tmp_path / "data"
+    _write_data(data, "train", range(0, 3))
+    _write_data(data, "val", range(0, 2))
+    vae = tmp_path / "vae.pt"
+    _tiny_vae(vae)
+    run = tmp_path / "checkpoints" / "dit_v2-s"
+    export = tmp_path / "export"
+    cmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--size", "s", "--vae", str(vae), "--total-steps", "3",
+           "--batch", "2", "--val-every", "2", "--val-shapes", "2", "--threads", "1", "--data", str(data),
+           "--run", str(run), "--export", str(export), "--warmup", "2"]
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
+    ck = torch.load(run / "ckpt.pt", weights_only=False)
+    assert ck["run"]["step"] == 3 and ck["run"]["cursor"] == {"n": 3, "seed": 0, "epoch": 1, "pos": 3}
+    # 6 draws over 3 shapes: the second epoch is used up (it wraps at the next draw)
+    hist = json.loads((run / "curve.json").read_text())
+    assert [h["step"] for h in hist] == [2, 3] and all(h["val"] > 0 for h in hist)
+    lat_dirs = list(export.glob("latents_*"))
+    assert len(lat_dirs) == 1 and len(list(lat_dirs[0].glob("lat_*.pt"))) == 1
+    blob = torch.load(next(lat_dirs[0].glob("lat_*.pt")), weights_only=True)
+    assert blob["lat"].shape == (3, 4, 16, 4)  # 3 shapes x 4 quarter turns x T x C
+    best = torch.load(export / "best.pt", weights_only=False)
+    assert best["meta"]["vae_tag"] == td.vae_tag(vae) and best["dit_params"]["input_size"] == 16
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
+    assert "resumed at step 3" in (export / "train.log").read_text()
+
+    ship = load_tool("ship_tiny")
+    out = ship.ship_shape_v2(vae, export / "best.pt", tmp_path / "shipped")
+    from rpg_cli.models.hunyuan.loader import from_pretrained
+
+    m = from_pretrained(out)
+    assert m.multiview and m.vae.config.num_latents == 16
+    got = m.dit.state_dict()
+    assert set(got) == set(best["dit"]) and all(torch.equal(got[k].float(), v.float()) for k, v in best["dit"].items())
+    assert m.scale_factor == 0.5
+    import yaml
+
+    cfg = yaml.safe_load((out / "hunyuan3d-dit-v2-1" / "config.yaml").read_text())
+    tr = cfg["rpg"]["training"]
+    assert tr["generation"] == "v2" and tr["vae"]["steps"] == 7 and tr["dit"]["vae_tag"] == td.vae_tag(vae)
+    other = tmp_path / "other.pt"
+    _tiny_vae(other)
+    torch.save({**torch.load(other, weights_only=False), "meta": {"step": 8}}, other)  # a different file
+    try:
+        ship.ship_shape_v2(other, export / "best.pt", tmp_path / "wrong")
+    except SystemExit as e:
+        assert "trained on VAE" in str(e)
+    else:
+        raise AssertionError("a DiT shipped with a VAE it was not trained on")

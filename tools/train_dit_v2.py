@@ -1,0 +1,331 @@
+"""Train the rpg-tiny v2 multi-view DiT (`ShapeDiT` + `MultiViewConditioner`, jointly) on the shape world.
+
+Flow matching in the latent space of a trained v2 ShapeVAE (`--vae runs/vae_v2-<size>/best.pt`, latents
+times its scale_factor), Hunyuan3D-2.1 convention: x_t = t x1 + (1 - t) x0, x0 ~ N(0, I) noise, x1 data,
+target v = x1 - x0, t ~ U[0, 1].
+
+Data (tools/make_world_data.py, one plan): `geo_*.npz` for the shapes and `views_*.npz` (`--views V
+--appearance`) for their renders, joined on the plan item.
+- Condition: 1-4 views per sample (one count per batch). Each view goes through the pipeline's own
+  `preprocess_image` (mask = rendered depth > 0, 0.15 border, ImageNet normalisation) with its intrinsics
+  moved to the crop (`crop_intrinsics`), exactly as the segment stage prepares a user's images.
+  Plücker rays per DINO patch in the relative canonical frame: the world is turned about Y by the
+  method.md §4 rule w.r.t. the sample's first view (`canonical_yaw_k`), so the target latents are those
+  of the turned shape.
+- Targets: posterior means of the full cloud (pc_size surface rows, FPS queries from index 0) for the
+  4 quarter turns of every shape, computed once per VAE and cached under the run's export folder
+  (`latents_<vae tag>/lat_<shard>.pt`, fp16), reused while the VAE file is unchanged.
+- 10 % condition dropout (the context zeroed) for classifier-free guidance.
+- Validation: the flow-matching MSE on the first `--val-shapes` val items at fixed draws (noise, t on a
+  grid, 4 views), so runs of different sizes compare at equal wall time.
+
+Resumable as the other v2 trainers (tools/train_common.py): `checkpoints/dit_v2-<size>/ckpt.pt` + curve;
+the best weights by validation loss go to runs/dit_v2-<size>/best.pt with the VAE's lineage; tools/ship_tiny.py
+ships the pair.
+
+Usage: python tools/train_dit_v2.py --size m --vae runs/vae_v2-m/best.pt --minutes 60 --total-steps 20000
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import tiny_common as C  # noqa: E402
+import train_common as T  # noqa: E402
+from rpg_cli.geometry.cameras import camera_centers, canonical_yaw_k, rot_y_quarter, transform_cameras  # noqa: E402
+from rpg_cli.geometry.plucker import patch_ray_embedding  # noqa: E402
+from rpg_cli.models.hunyuan.conditioner import MultiViewConditioner, crop_intrinsics, preprocess_image  # noqa: E402
+from rpg_cli.models.hunyuan.dit import ShapeDiT  # noqa: E402
+from rpg_cli.models.hunyuan.vae import ShapeVAE  # noqa: E402
+
+IMAGE_SIZE = 112
+MAX_VIEWS = 4
+DINO_V2: dict = dict(C.DINO_CONFIG, hidden_size=128, num_hidden_layers=4, num_attention_heads=4,
+                     image_size=IMAGE_SIZE)
+SIZES: dict[str, dict] = {
+    "s": dict(hidden_size=192, depth=6, num_heads=6),
+    "m": dict(hidden_size=256, depth=8, num_heads=8),
+    "l": dict(hidden_size=320, depth=10, num_heads=8),
+}
+
+
+def dit_params(size: str, vae_params: dict) -> dict:
+    patches = (IMAGE_SIZE // DINO_V2["patch_size"]) ** 2
+    return dict(input_size=vae_params["num_latents"], in_channels=vae_params["embed_dim"],
+                context_dim=DINO_V2["hidden_size"], mlp_ratio=4.0, norm_type="layer", qk_norm_type="rms",
+                qk_norm=True, text_len=MAX_VIEWS * (1 + patches), qkv_bias=False, with_decoupled_ca=False,
+                use_pos_emb=False, use_attention_pooling=False, guidance_cond_proj_dim=None, num_moe_layers=0,
+                num_experts=2, moe_top_k=1, **SIZES[size])
+
+
+class WorldViews(T.ShardSet):
+    """The views shards of one split, as DINO inputs: images [n, V, 3, S, S] fp16, K of the crop, w2c.
+
+    The preprocessed arrays are cached beside each shard (`dino112_views_*.npz`, a regenerable cache)."""
+
+    kind = "views"
+
+    def arrays(self, npz) -> dict[str, np.ndarray]:
+        cache = self.dir / f"dino{IMAGE_SIZE}_{Path(npz.fid.name).name}" if hasattr(npz, "fid") else None
+        if cache is not None and cache.exists():
+            with np.load(cache) as c:
+                return {k: c[k] for k in c.files}
+        out = self._dino_inputs(npz)
+        if cache is not None:
+            tmp = cache.with_name(cache.stem + ".tmp.npz")
+            np.savez(tmp, **out)
+            tmp.replace(cache)
+        return out
+
+    @staticmethod
+    def _dino_inputs(npz) -> dict[str, np.ndarray]:
+        rgba, depth, K = npz["rgba"], npz["depth"], npz["K"]
+        n, v = rgba.shape[:2]
+        imgs = np.zeros((n, v, 3, IMAGE_SIZE, IMAGE_SIZE), np.float16)
+        Ks = np.zeros((n, v, 3, 3), np.float32)
+        for i in range(n):
+            for j in range(v):
+                img, Kc = cond_inputs(rgba[i, j, ..., :3], depth[i, j] > 0, K[i, j])
+                imgs[i, j], Ks[i, j] = img.half().numpy(), Kc.numpy()
+        return {"imgs": imgs, "K": Ks, "w2c": npz["w2c"], "item": npz["item"]}
+
+
+class GeoSurface(T.ShardSet):
+    """Only the surface samples (and plan item, seed) of the geo shards: what the latents are encoded from."""
+
+    kind = "geo"
+
+    def arrays(self, npz) -> dict[str, np.ndarray]:
+        return {k: npz[k] for k in ("surf", "seed", "item")}
+
+
+def cond_inputs(rgb: np.ndarray, mask: np.ndarray, K: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """One rendered view (uint8 RGB, foreground mask, intrinsics) -> (DINO input [3, S, S], its intrinsics)."""
+    if not mask.any():  # an empty render (never expected): the whole image
+        mask = np.ones_like(mask)
+    img, box = preprocess_image(rgb, mask, size=IMAGE_SIZE)
+    return img, crop_intrinsics(torch.from_numpy(np.asarray(K, np.float32)), box, IMAGE_SIZE)
+
+
+def vae_tag(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+
+
+@torch.no_grad()
+def quarter_turn_latents(vae: ShapeVAE, surf: np.ndarray, seed: int, scale: float, bf16: bool) -> torch.Tensor:
+    """One shape's surface samples [S, 6] -> posterior means of its 4 quarter turns about Y [4, T, C] * scale."""
+    pc, T_ = vae.config.pc_size, vae.config.num_latents
+    rng = np.random.default_rng(seed)
+    rows = C.surface_rows(surf[rng.choice(surf.shape[0], pc, replace=False)].astype(np.float32))
+    turned, queries = [], []
+    for j in range(4):
+        R = rot_y_quarter(j)
+        r = rows.clone()
+        r[:, :3], r[:, 3:6] = rows[:, :3] @ R.T, rows[:, 3:6] @ R.T
+        turned.append(r)
+        queries.append(C.fps_rows(r, T_, 0))
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        z = vae.encode(torch.stack(turned), torch.stack(queries))
+    return z.float() * scale
+
+
+def latent_table(vae: ShapeVAE, vae_file: Path, scale: float, geo: GeoSurface, cache_dir: Path, bf16: bool,
+                 log: Path) -> dict[int, torch.Tensor]:
+    """item -> [4, T, C] latents for every geo item, computed shard by shard and cached (fp16) in cache_dir."""
+    out: dict[int, torch.Tensor] = {}
+    d = cache_dir / f"latents_{vae_tag(vae_file)}"
+    items, seeds, surf = geo.cat["item"], geo.cat["seed"], geo.cat["surf"]
+    order = np.argsort(items)
+    t0 = time.time()
+    for s0 in range(0, len(order), 50):
+        idx = order[s0:s0 + 50]
+        path = d / f"lat_{int(items[idx[0]]):07d}.pt"
+        if path.exists():
+            blob = torch.load(path, weights_only=True)
+            if blob["items"].tolist() == items[idx].tolist():
+                out.update({int(i): z for i, z in zip(blob["items"].tolist(), blob["lat"])})
+                continue
+        lat = torch.stack([quarter_turn_latents(vae, surf[i], int(seeds[i]), scale, bf16) for i in idx]).half()
+        T.atomic_save({"items": torch.from_numpy(items[idx]), "lat": lat}, path)
+        out.update({int(i): z for i, z in zip(items[idx].tolist(), lat)})
+        C.log(log, f"latents: {len(out)}/{len(order)} shapes, {time.time() - t0:.0f} s")
+    return out
+
+
+def sample_condition(views: dict, rows: np.ndarray, lat: dict[int, torch.Tensor], n_views: int,
+                     rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """-> images [B, V, 3, S, S], rays [B, V, P, 6], target latents [B, T, C] in the relative canonical frame."""
+    imgs, rays, lats = [], [], []
+    total = views["imgs"].shape[1]
+    for r in rows:
+        vs = np.sort(rng.choice(total, n_views, replace=False)) if n_views < total else np.arange(total)
+        vs = rng.permutation(vs)
+        w2c = torch.from_numpy(views["w2c"][r, vs])
+        k = canonical_yaw_k(camera_centers(w2c[0]))
+        j = (-k) % 4
+        S = torch.eye(4)
+        S[:3, :3] = rot_y_quarter(j)
+        rays.append(patch_ray_embedding(torch.from_numpy(views["K"][r, vs]), transform_cameras(w2c, S),
+                                        IMAGE_SIZE, IMAGE_SIZE, DINO_V2["patch_size"]))
+        imgs.append(torch.from_numpy(views["imgs"][r, vs].astype(np.float32)))
+        lats.append(lat[int(views["item"][r])][j].float())
+    return torch.stack(imgs), torch.stack(rays), torch.stack(lats)
+
+
+def flow_loss(dit: ShapeDiT, cond: MultiViewConditioner, imgs, rays, x1, x0, t, drop, bf16: bool) -> torch.Tensor:
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        ctx = cond(imgs, rays)
+        ctx = torch.where(drop[:, None, None], torch.zeros_like(ctx), ctx)
+        xt = t[:, None, None] * x1 + (1 - t[:, None, None]) * x0
+        v = dit(xt, t, ctx).float()
+    return (v - (x1 - x0)).square().mean()
+
+
+@torch.no_grad()
+def validate(dit, cond, views: dict, lat: dict, n: int, bf16: bool) -> float:
+    """Flow MSE on the first n val items: 4 views, t on a fixed grid, fixed noise."""
+    dit.eval()
+    cond.eval()
+    rng = np.random.default_rng(4321)
+    gen = torch.Generator().manual_seed(4321)
+    rows = [r for r in range(len(views["item"])) if int(views["item"][r]) in lat][:n]
+    losses = []
+    for s0 in range(0, len(rows), 8):
+        rr = np.asarray(rows[s0:s0 + 8])
+        imgs, rays, x1 = sample_condition(views, rr, lat, MAX_VIEWS, rng)
+        for t_val in (0.2, 0.5, 0.8):
+            x0 = torch.randn(x1.shape, generator=gen)
+            t = torch.full((len(rr),), t_val)
+            drop = torch.zeros(len(rr), dtype=torch.bool)
+            losses.append(flow_loss(dit, cond, imgs, rays, x1, x0, t, drop, bf16).item() * len(rr))
+    dit.train()
+    cond.train()
+    return sum(losses) / (3 * max(len(rows), 1))
+
+
+def joined(views: T.ShardSet, lat: dict) -> np.ndarray:
+    """Rows of the views set whose shape has latents."""
+    return np.asarray([r for r in range(len(views)) if int(views.cat["item"][r]) in lat], np.int64)
+
+
+class Pair(torch.nn.Module):
+    """The DiT and its conditioner as one module, so one optimiser and one checkpoint hold both."""
+
+    def __init__(self, dit: ShapeDiT, cond: MultiViewConditioner) -> None:
+        super().__init__()
+        self.dit, self.cond = dit, cond
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", choices=sorted(SIZES), default="m")
+    ap.add_argument("--vae", type=Path, required=True, help="a v2 VAE export (runs/vae_v2-<size>/best.pt)")
+    ap.add_argument("--minutes", type=float, default=30.0)
+    ap.add_argument("--total-steps", type=int, default=20000, help="schedule length (kept from the checkpoint)")
+    ap.add_argument("--warmup", type=int, default=200)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=4e-4)
+    ap.add_argument("--cond-dropout", type=float, default=0.1)
+    ap.add_argument("--val-every", type=int, default=200)
+    ap.add_argument("--val-shapes", type=int, default=48)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--fp32", action="store_true")
+    ap.add_argument("--data", type=Path, default=C.RUNS / "world")
+    ap.add_argument("--run", type=Path, default=None, help="checkpoint folder (default checkpoints/dit_v2-<size>)")
+    ap.add_argument("--export", type=Path, default=None, help="best.pt and train.log folder (default runs/<run name>)")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    bf16 = not a.fp32
+    run = a.run or T.CHECKPOINTS / f"dit_v2-{a.size}"
+    export_dir = a.export or C.RUNS / run.name
+    export_dir.mkdir(parents=True, exist_ok=True)
+    log = export_dir / "train.log"
+    vx = torch.load(a.vae, weights_only=False)
+    vae = ShapeVAE(**vx["params"]).eval()
+    vae.load_state_dict(vx["state_dict"])
+    scale = float(vx["params"]["scale_factor"])
+    params = dit_params(a.size, vx["params"])
+    torch.manual_seed(a.seed)
+    model = Pair(ShapeDiT(**params), MultiViewConditioner(DINO_V2, multiview=True))
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.01)
+    np_rng = np.random.default_rng(a.seed)
+    ckpt = run / "ckpt.pt"
+    if ckpt.exists():
+        st = T.load_checkpoint(ckpt, model, opt, np_rng)
+        C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
+        if st.args.get("vae_tag") != vae_tag(a.vae):
+            raise SystemExit(f"{ckpt}: trained on VAE {st.args.get('vae_tag')}, but {a.vae} is {vae_tag(a.vae)}")
+    else:
+        st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
+                                                   "vae": str(a.vae), "vae_tag": vae_tag(a.vae)})
+    geo, val_geo = GeoSurface(a.data, "train"), GeoSurface(a.data, "val")
+    lat = latent_table(vae, a.vae, scale, geo, export_dir, bf16, log)
+    val_lat = latent_table(vae, a.vae, scale, val_geo, export_dir / "val", bf16, log) if len(val_geo) else {}
+    del vae
+    views, val_views = WorldViews(a.data, "train"), WorldViews(a.data, "val")
+    rows = joined(views, lat)
+    cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(rows), seed=a.seed)
+    cursor.n = len(rows)  # shards written since the last sitting join here (the data set is fixed within one)
+    C.log(log, f"size {a.size}: DiT {sum(p.numel() for p in model.dit.parameters()) / 1e6:.2f} M, conditioner "
+               f"{sum(p.numel() for p in model.cond.parameters()) / 1e6:.2f} M; {len(rows)} train shapes with views, "
+               f"{len(joined(val_views, val_lat)) if len(val_views) else 0} val; bf16 {bf16}")
+    gen = torch.Generator().manual_seed(a.seed * 1000 + st.step)
+    stop, timer = T.StopFlag(), T.Timer(a.minutes * 60, st.elapsed)
+    title = f"DiT v2-{a.size}: flow-matching MSE"
+    ema = None
+    while st.step < st.total and not stop.stop and not timer.over():
+        for g in opt.param_groups:
+            g["lr"] = T.lr_at_step(st.step, st.total, a.lr, st.args.get("warmup", 500))
+        nv = int(np_rng.integers(1, MAX_VIEWS + 1))
+        imgs, rays, x1 = sample_condition(views.cat, rows[cursor.take(a.batch)], lat, nv, np_rng)
+        x0 = torch.randn(x1.shape, generator=gen)
+        t = torch.rand(a.batch, generator=gen)
+        drop = torch.rand(a.batch, generator=gen) < a.cond_dropout
+        loss = flow_loss(model.dit, model.cond, imgs, rays, x1, x0, t, drop, bf16)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        st.step += 1
+        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+        if st.step % 25 == 0:
+            C.log(log, f"step {st.step} views {nv} loss {loss.item():.4f} ema {ema:.4f} "
+                       f"lr {opt.param_groups[0]['lr']:.2e} {timer.elapsed():.0f}s")
+        if st.step % a.val_every == 0 or st.step == st.total:
+            entry = {"step": st.step, "wall_s": round(timer.elapsed(), 1), "train": ema}
+            if val_lat:
+                entry["val"] = validate(model.dit, model.cond, val_views.cat, val_lat, a.val_shapes, bf16)
+                if entry["val"] < st.best_val:
+                    st.best_val, st.best_step = entry["val"], st.step
+                    export(model, params, export_dir / "best.pt", a, vx, st, timer, len(rows))
+            st.history.append(entry)
+            C.log(log, f"eval {entry}")
+            st.elapsed, st.cursor = timer.elapsed(), cursor.state()
+            T.save_run(run, model, opt, st, np_rng, title)
+    st.elapsed, st.cursor = timer.elapsed(), cursor.state()
+    T.save_run(run, model, opt, st, np_rng, title)
+    C.log(log, f"stopped at step {st.step} ({'signal' if stop.stop else 'time' if timer.over() else 'done'}), "
+               f"best val {st.best_val:.4f} at step {st.best_step}")
+
+
+def export(model: Pair, params: dict, path: Path, a, vx: dict, st: T.RunState, timer: T.Timer, shapes: int) -> None:
+    T.atomic_save({"dit_params": params, "dino_config": DINO_V2, "image_size": IMAGE_SIZE,
+                   "dit": model.dit.state_dict(), "conditioner": model.cond.state_dict(),
+                   "meta": {"step": st.step, "val": st.best_val, "size": a.size, "wall_s": timer.elapsed(),
+                            "shapes": shapes, "bf16": not a.fp32, "cond_dropout": a.cond_dropout,
+                            "views_per_sample": f"1-{MAX_VIEWS}", "vae": str(a.vae), "vae_tag": vae_tag(a.vae),
+                            "vae_meta": vx.get("meta", {})}}, path)
+
+
+if __name__ == "__main__":
+    main()
