@@ -45,7 +45,10 @@ def load_tool(name: str):
     if str(TOOLS) not in sys.path:  # tools import their siblings (tiny_common, train_common)
         sys.path.insert(0, str(TOOLS))
     spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
+    if name in sys.modules and getattr(sys.modules[name], "__file__", None) == str(TOOLS / f"{name}.py"):
+        return sys.modules[name]  # already imported (a tool imports its siblings by name)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # dataclasses look their module up there
     spec.loader.exec_module(mod)
     return mod
 REAL = SHARED / "data" / "real"

@@ -115,7 +115,7 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     export = tmp_path / "export"
     cmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--size", "s", "--vae", str(vae), "--total-steps", "3",
            "--batch", "2", "--val-every", "2", "--val-shapes", "2", "--threads", "1", "--data", str(data),
-           "--run", str(run), "--export", str(export), "--warmup", "2"]
+           "--run", str(run), "--export", str(export), "--warmup", "2", "--latents", str(tmp_path / "lat")]
     env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
     subprocess.run(cmd, check=True, capture_output=True, env=env)
     ck = torch.load(run / "ckpt.pt", weights_only=False)
@@ -123,7 +123,8 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     # 6 draws over 3 shapes: the second epoch is used up (it wraps at the next draw)
     hist = json.loads((run / "curve.json").read_text())
     assert [h["step"] for h in hist] == [2, 3] and all(h["val"] > 0 for h in hist)
-    lat_dirs = list(export.glob("latents_*"))
+    lat_dirs = list((tmp_path / "lat" / "train").glob("*"))
+    assert [p.name for p in lat_dirs] == [td.vae_tag(vae)] and len(list((tmp_path / "lat" / "val").glob("*/lat_*")))
     assert len(lat_dirs) == 1 and len(list(lat_dirs[0].glob("lat_*.pt"))) == 1
     blob = torch.load(next(lat_dirs[0].glob("lat_*.pt")), weights_only=True)
     assert blob["lat"].shape == (3, 4, 16, 4)  # 3 shapes x 4 quarter turns x T x C

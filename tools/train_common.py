@@ -223,8 +223,8 @@ class ShardSet:
             self.files.append(p)
             for k, v in arrays.items():
                 self.parts.setdefault(k, []).append(v)
-        if new and self.parts.get("item"):
-            order = np.argsort(np.concatenate(self.parts["item"]), kind="stable")
+        if new and self.parts.get("item"):  # plan order; an item in two shards (other shard sizes) kept once
+            _, order = np.unique(np.concatenate(self.parts["item"]), return_index=True)
             self.cat = {k: np.concatenate(v)[order] for k, v in self.parts.items()}
         return len(self)
 

@@ -13,8 +13,8 @@ Data (tools/make_world_data.py, one plan): `geo_*.npz` for the shapes and `views
   method.md §4 rule w.r.t. the sample's first view (`canonical_yaw_k`), so the target latents are those
   of the turned shape.
 - Targets: posterior means of the full cloud (pc_size surface rows, FPS queries from index 0) for the
-  4 quarter turns of every shape, computed once per VAE and cached under the run's export folder
-  (`latents_<vae tag>/lat_<shard>.pt`, fp16), reused while the VAE file is unchanged.
+  4 quarter turns of every shape, computed once per VAE and cached (`--latents`, default
+  runs/dit_v2_latents/<split>/<vae tag>/lat_<item>.pt, fp16), shared by every run on the same VAE file.
 - 10 % condition dropout (the context zeroed) for classifier-free guidance.
 - Validation: the flow-matching MSE on the first `--val-shapes` val items at fixed draws (noise, t on a
   grid, 4 views), so runs of different sizes compare at equal wall time.
@@ -141,7 +141,7 @@ def latent_table(vae: ShapeVAE, vae_file: Path, scale: float, geo: GeoSurface, c
                  log: Path) -> dict[int, torch.Tensor]:
     """item -> [4, T, C] latents for every geo item, computed shard by shard and cached (fp16) in cache_dir."""
     out: dict[int, torch.Tensor] = {}
-    d = cache_dir / f"latents_{vae_tag(vae_file)}"
+    d = cache_dir / vae_tag(vae_file)
     items, seeds, surf = geo.cat["item"], geo.cat["seed"], geo.cat["surf"]
     order = np.argsort(items)
     t0 = time.time()
@@ -240,6 +240,8 @@ def main() -> None:
     ap.add_argument("--fp32", action="store_true")
     ap.add_argument("--data", type=Path, default=C.RUNS / "world")
     ap.add_argument("--run", type=Path, default=None, help="checkpoint folder (default checkpoints/dit_v2-<size>)")
+    ap.add_argument("--latents", type=Path, default=C.RUNS / "dit_v2_latents",
+                    help="latent cache (<split>/<vae tag>/lat_*.pt), shared by runs on the same VAE")
     ap.add_argument("--export", type=Path, default=None, help="best.pt and train.log folder (default runs/<run name>)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
@@ -269,8 +271,8 @@ def main() -> None:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
                                                    "vae": str(a.vae), "vae_tag": vae_tag(a.vae)})
     geo, val_geo = GeoSurface(a.data, "train"), GeoSurface(a.data, "val")
-    lat = latent_table(vae, a.vae, scale, geo, export_dir, bf16, log)
-    val_lat = latent_table(vae, a.vae, scale, val_geo, export_dir / "val", bf16, log) if len(val_geo) else {}
+    lat = latent_table(vae, a.vae, scale, geo, a.latents / "train", bf16, log)
+    val_lat = latent_table(vae, a.vae, scale, val_geo, a.latents / "val", bf16, log) if len(val_geo) else {}
     del vae
     views, val_views = WorldViews(a.data, "train"), WorldViews(a.data, "val")
     rows = joined(views, lat)

@@ -1,0 +1,65 @@
+"""tools/train_common.py: the step schedule, the data cursor, shard loading and resumable checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import load_tool
+
+T = load_tool("train_common")
+
+
+def test_schedule_warms_up_then_decays_to_the_floor():
+    lr = [T.lr_at_step(s, 1000, 1.0, warmup=100) for s in range(1001)]
+    assert lr[0] == pytest.approx(0.01) and lr[99] == pytest.approx(1.0)
+    assert all(a <= b + 1e-12 for a, b in zip(lr[:100], lr[1:100]))  # rising during warm-up
+    assert all(a >= b - 1e-12 for a, b in zip(lr[100:], lr[101:]))  # then never rising
+    assert lr[1000] == pytest.approx(0.05) and lr[550] == pytest.approx(0.525)
+
+
+def test_cursor_walks_a_permutation_per_epoch_and_resumes_exactly():
+    c = T.Cursor(n=7, seed=3)
+    first = np.concatenate([c.take(3) for _ in range(3)])[:7]
+    assert sorted(first.tolist()) == list(range(7))
+    a = T.Cursor(n=7, seed=3)
+    a.take(5)
+    b = T.Cursor(**a.state())
+    assert a.take(11).tolist() == b.take(11).tolist()
+    assert T.Cursor(n=7, seed=4).take(7).tolist() != T.Cursor(n=7, seed=3).take(7).tolist()
+
+
+def test_shards_load_in_plan_order_once_and_skip_unreadable(tmp_path):
+    d = tmp_path / "train"
+    d.mkdir()
+    np.savez(d / "geo_0000004.npz", item=np.arange(4, 8), x=np.arange(4, 8) * 10)
+    np.savez(d / "geo_0000000.npz", item=np.arange(0, 5), x=np.arange(0, 5) * 10)  # overlaps item 4
+    (d / "geo_0000008.npz").write_bytes(b"partial")  # a shard being written
+    s = T.ShardSet(tmp_path, "train")
+    assert s.cat["item"].tolist() == list(range(8)) and s.cat["x"].tolist() == [10 * i for i in range(8)]
+    np.savez(d / "geo_0000008.npz", item=np.arange(8, 10), x=np.arange(8, 10) * 10)
+    assert s.refresh() == 10 and s.cat["item"][-1] == 9
+
+
+def test_checkpoint_round_trip_keeps_the_run_and_halves_the_moments(tmp_path):
+    torch.manual_seed(0)
+    model = torch.nn.Linear(64, 64)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    model(torch.randn(4, 64)).square().mean().backward()
+    opt.step()
+    rng = np.random.default_rng(5)
+    st = T.RunState(step=12, total=100, cursor={"n": 3, "seed": 0, "epoch": 1, "pos": 2},
+                    history=[{"step": 10, "train": 0.5, "val": 0.4}, {"step": 12, "train": 0.3, "val": 0.35}])
+    T.save_run(tmp_path / "run", model, opt, st, rng, "test")
+    ck = torch.load(tmp_path / "run" / "ckpt.pt", weights_only=False)
+    assert ck["opt"]["state"][0]["exp_avg"].dtype == torch.bfloat16
+    assert (tmp_path / "run" / "curve.png").stat().st_size > 1000
+    model2 = torch.nn.Linear(64, 64)
+    opt2 = torch.optim.AdamW(model2.parameters(), lr=1e-3)
+    rng2 = np.random.default_rng(0)
+    got = T.load_checkpoint(tmp_path / "run" / "ckpt.pt", model2, opt2, rng2)
+    assert got.step == 12 and got.cursor == st.cursor and got.history == st.history
+    assert torch.equal(model2.weight, model.weight) and rng2.integers(1 << 30) == rng.integers(1 << 30)
+    m1, m2 = opt.state_dict()["state"][0]["exp_avg"], opt2.state_dict()["state"][0]["exp_avg"]
+    assert m2.dtype == torch.float32 and torch.allclose(m1, m2, rtol=1e-2, atol=1e-8)
