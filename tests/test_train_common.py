@@ -63,3 +63,16 @@ def test_checkpoint_round_trip_keeps_the_run_and_halves_the_moments(tmp_path):
     assert torch.equal(model2.weight, model.weight) and rng2.integers(1 << 30) == rng.integers(1 << 30)
     m1, m2 = opt.state_dict()["state"][0]["exp_avg"], opt2.state_dict()["state"][0]["exp_avg"]
     assert m2.dtype == torch.float32 and torch.allclose(m1, m2, rtol=1e-2, atol=1e-8)
+
+
+def test_runs_compare_at_equal_wall_time():
+    cr = load_tool("compare_runs")
+    fast = [{"step": 100, "wall_s": 100.0, "val": 0.5}, {"step": 200, "wall_s": 200.0, "val": 0.3},
+            {"step": 300, "wall_s": 300.0, "val": 0.35}, {"step": 400, "wall_s": 400.0, "val": 0.1}]
+    slow = [{"step": 50, "wall_s": 150.0, "val": 0.4}, {"step": 100, "wall_s": 310.0, "val": 0.25}]
+    res = cr.compare({"fast": fast, "slow": slow})
+    assert res["at_wall_s"] == 310.0  # the longest time both reached: fast's 400 s evaluation is not counted
+    assert res["runs"]["fast"]["val"] == 0.3 and res["runs"]["fast"]["best_step"] == 200
+    assert res["winner"] == "slow" and res["runs"]["slow"]["s_per_step"] == pytest.approx(3.1)
+    assert cr.compare({"fast": fast, "slow": slow}, at=120.0)["winner"] == "fast"
+    assert cr.compare({"fast": fast, "slow": slow}, at=50.0)["winner"] is None

@@ -138,12 +138,15 @@ def quarter_turn_latents(vae: ShapeVAE, surf: np.ndarray, seed: int, scale: floa
 
 
 def latent_table(vae: ShapeVAE, vae_file: Path, scale: float, geo: GeoSurface, cache_dir: Path, bf16: bool,
-                 log: Path) -> dict[int, torch.Tensor]:
-    """item -> [4, T, C] latents for every geo item, computed shard by shard and cached (fp16) in cache_dir."""
+                 log: Path, only: set[int] | None = None) -> dict[int, torch.Tensor]:
+    """item -> [4, T, C] latents for the geo items (those in `only`, if given), computed in chunks of 50 and
+    cached (fp16) in cache_dir/<vae tag>/."""
     out: dict[int, torch.Tensor] = {}
     d = cache_dir / vae_tag(vae_file)
     items, seeds, surf = geo.cat["item"], geo.cat["seed"], geo.cat["surf"]
     order = np.argsort(items)
+    if only is not None:
+        order = np.asarray([i for i in order if int(items[i]) in only], np.int64)
     t0 = time.time()
     for s0 in range(0, len(order), 50):
         idx = order[s0:s0 + 50]
@@ -227,7 +230,7 @@ class Pair(torch.nn.Module):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", choices=sorted(SIZES), default="m")
-    ap.add_argument("--vae", type=Path, required=True, help="a v2 VAE export (runs/vae_v2-<size>/best.pt)")
+    ap.add_argument("--vae", type=Path, default=None, help="a v2 VAE export (runs/vae_v2-<size>/best.pt)")
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--total-steps", type=int, default=20000, help="schedule length (kept from the checkpoint)")
     ap.add_argument("--warmup", type=int, default=200)
@@ -244,6 +247,8 @@ def main() -> None:
                     help="latent cache (<split>/<vae tag>/lat_*.pt), shared by runs on the same VAE")
     ap.add_argument("--export", type=Path, default=None, help="best.pt and train.log folder (default runs/<run name>)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
+    ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
@@ -252,6 +257,12 @@ def main() -> None:
     export_dir = a.export or C.RUNS / run.name
     export_dir.mkdir(parents=True, exist_ok=True)
     log = export_dir / "train.log"
+    if a.prepare_views:  # independent of the VAE
+        views, val_views = WorldViews(a.data, "train"), WorldViews(a.data, "val")
+        C.log(log, f"DINO inputs cached for {len(views)} train and {len(val_views)} val shapes")
+        return
+    if a.vae is None:
+        raise SystemExit("--vae: required (a tools/train_vae_v2.py best.pt)")
     vx = torch.load(a.vae, weights_only=False)
     vae = ShapeVAE(**vx["params"]).eval()
     vae.load_state_dict(vx["state_dict"])
@@ -270,11 +281,16 @@ def main() -> None:
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
                                                    "vae": str(a.vae), "vae_tag": vae_tag(a.vae)})
-    geo, val_geo = GeoSurface(a.data, "train"), GeoSurface(a.data, "val")
-    lat = latent_table(vae, a.vae, scale, geo, a.latents / "train", bf16, log)
-    val_lat = latent_table(vae, a.vae, scale, val_geo, a.latents / "val", bf16, log) if len(val_geo) else {}
-    del vae
     views, val_views = WorldViews(a.data, "train"), WorldViews(a.data, "val")
+    geo, val_geo = GeoSurface(a.data, "train"), GeoSurface(a.data, "val")
+    with_views = set(views.cat["item"].tolist()) if len(views) else set()
+    lat = latent_table(vae, a.vae, scale, geo, a.latents / "train", bf16, log, with_views)
+    val_with_views = set(val_views.cat["item"][: a.val_shapes].tolist()) if len(val_views) else set()
+    val_lat = latent_table(vae, a.vae, scale, val_geo, a.latents / "val", bf16, log, val_with_views)
+    del vae
+    if a.prepare:
+        C.log(log, f"prepared: {len(lat)} train and {len(val_lat)} val shapes' latents")
+        return
     rows = joined(views, lat)
     cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(rows), seed=a.seed)
     cursor.n = len(rows)  # shards written since the last sitting join here (the data set is fixed within one)
