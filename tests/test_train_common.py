@@ -40,6 +40,7 @@ def test_shards_load_in_plan_order_once_and_skip_unreadable(tmp_path):
     assert s.cat["item"].tolist() == list(range(8)) and s.cat["x"].tolist() == [10 * i for i in range(8)]
     np.savez(d / "geo_0000008.npz", item=np.arange(8, 10), x=np.arange(8, 10) * 10)
     assert s.refresh() == 10 and s.cat["item"][-1] == 9
+    assert T.ShardSet(tmp_path, "train", limit=4).cat["item"].tolist() == list(range(5))
 
 
 def test_checkpoint_round_trip_keeps_the_run_and_halves_the_moments(tmp_path):

@@ -195,15 +195,17 @@ def draw_curve(history: list[dict], path: Path, title: str, keys: tuple[str, ...
 class ShardSet:
     """The `<kind>_*.npz` shards of one split (tools/make_world_data.py) in memory, in plan-item order.
 
-    `cat[key]` holds every loaded item stacked on axis 0; `refresh()` picks up shards written since
+    `cat[key]` holds every loaded item stacked on axis 0 (`limit`: only the shards that start below that
+    plan item); `refresh()` picks up shards written since
     (a shard still being written is skipped until it is complete). Subclasses say which arrays to keep
     and how (`arrays(npz) -> dict`); every dict must include `item`.
     """
 
     kind = "geo"
 
-    def __init__(self, root: Path, split: str) -> None:
+    def __init__(self, root: Path, split: str, limit: int | None = None) -> None:
         self.dir = Path(root) / split
+        self.limit = limit  # only shards whose first plan item is below this
         self.files: list[Path] = []
         self.parts: dict[str, list[np.ndarray]] = {}
         self.cat: dict[str, np.ndarray] = {}
@@ -213,7 +215,8 @@ class ShardSet:
         return {k: npz[k] for k in npz.files}
 
     def refresh(self) -> int:
-        new = sorted(p for p in self.dir.glob(f"{self.kind}_*.npz") if p not in self.files)
+        new = sorted(p for p in self.dir.glob(f"{self.kind}_*.npz") if p not in self.files and (
+            self.limit is None or int(p.stem.split("_")[-1]) < self.limit))
         for p in new:
             try:
                 with np.load(p) as d:

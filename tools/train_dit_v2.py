@@ -247,6 +247,8 @@ def main() -> None:
                     help="latent cache (<split>/<vae tag>/lat_*.pt), shared by runs on the same VAE")
     ap.add_argument("--export", type=Path, default=None, help="best.pt and train.log folder (default runs/<run name>)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-items", type=int, default=None,
+                    help="train on the plan's first items only (the shards starting below this item)")
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
     ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
@@ -258,7 +260,7 @@ def main() -> None:
     export_dir.mkdir(parents=True, exist_ok=True)
     log = export_dir / "train.log"
     if a.prepare_views:  # independent of the VAE
-        views, val_views = WorldViews(a.data, "train"), WorldViews(a.data, "val")
+        views, val_views = WorldViews(a.data, "train", a.max_items), WorldViews(a.data, "val")
         C.log(log, f"DINO inputs cached for {len(views)} train and {len(val_views)} val shapes")
         return
     if a.vae is None:
@@ -281,7 +283,7 @@ def main() -> None:
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
                                                    "vae": str(a.vae), "vae_tag": vae_tag(a.vae)})
-    views, val_views = WorldViews(a.data, "train"), WorldViews(a.data, "val")
+    views, val_views = WorldViews(a.data, "train", a.max_items), WorldViews(a.data, "val")
     geo, val_geo = GeoSurface(a.data, "train"), GeoSurface(a.data, "val")
     with_views = set(views.cat["item"].tolist()) if len(views) else set()
     lat = latent_table(vae, a.vae, scale, geo, a.latents / "train", bf16, log, with_views)
