@@ -53,8 +53,8 @@ def test_checkpoint_round_trip_keeps_the_run_and_halves_the_moments(tmp_path):
     st = T.RunState(step=12, total=100, cursor={"n": 3, "seed": 0, "epoch": 1, "pos": 2},
                     history=[{"step": 10, "train": 0.5, "val": 0.4}, {"step": 12, "train": 0.3, "val": 0.35}])
     T.save_run(tmp_path / "run", model, opt, st, rng, "test")
-    ck = torch.load(tmp_path / "run" / "ckpt.pt", weights_only=False)
-    assert ck["opt"]["state"][0]["exp_avg"].dtype == torch.bfloat16
+    ck = torch.load(tmp_path / "run" / "optim.pt", weights_only=False)
+    assert ck["opt"]["state"][0]["exp_avg"].dtype == torch.bfloat16 and ck["step"] == 12
     assert (tmp_path / "run" / "curve.png").stat().st_size > 1000
     model2 = torch.nn.Linear(64, 64)
     opt2 = torch.optim.AdamW(model2.parameters(), lr=1e-3)
@@ -77,3 +77,18 @@ def test_runs_compare_at_equal_wall_time():
     assert res["winner"] == "slow" and res["runs"]["slow"]["s_per_step"] == pytest.approx(3.1)
     assert cr.compare({"fast": fast, "slow": slow}, at=120.0)["winner"] == "fast"
     assert cr.compare({"fast": fast, "slow": slow}, at=50.0)["winner"] is None
+
+
+def test_a_stale_optimiser_file_resets_the_moments_not_the_weights(tmp_path, capsys):
+    model = torch.nn.Linear(4, 4)
+    opt = torch.optim.AdamW(model.parameters())
+    model(torch.randn(2, 4)).sum().backward()
+    opt.step()
+    rng = np.random.default_rng(0)
+    T.save_run(tmp_path, model, opt, T.RunState(step=5, total=10), rng, "t")
+    T.save_checkpoint(tmp_path / "other.pt", model, opt, T.RunState(step=6, total=10), rng)  # optim.pt: step 6
+    m2 = torch.nn.Linear(4, 4)
+    o2 = torch.optim.AdamW(m2.parameters())
+    st = T.load_checkpoint(tmp_path / "ckpt.pt", m2, o2, np.random.default_rng(1))
+    assert st.step == 5 and torch.equal(m2.weight, model.weight) and not o2.state_dict()["state"]
+    assert "moments reset" in capsys.readouterr().err

@@ -1,10 +1,10 @@
 """Resumable training for the rpg-tiny v2 trainers (tools/, not part of the installed CLI).
 
 A run lives in one folder (`checkpoints/<model>/` in the repository, outside the package):
-    ckpt.pt       everything to continue: model (fp32 master weights), optimiser with its moments in
-                  bfloat16 (so the file stays small: < 50 MB for the v2 sizes), step, the schedule's total,
-                  the data cursor (epoch, position), the numpy and torch RNG states, the run's arguments
-                  and its loss history. Written atomically (temp + rename).
+    ckpt.pt       model (fp32 master weights), step, the schedule's total, the data cursor (epoch,
+                  position), the numpy and torch RNG states, the run's arguments and its loss history;
+    optim.pt      the optimiser with its moments in bfloat16, tagged with its step (two files, so each
+                  stays < 50 MB for the v2 sizes). Both written atomically (temp + rename).
     curve.json    the loss history (train EMA and validation per evaluation), and
     curve.png     the same drawn, so a person can judge the run at a glance.
 The best weights by validation loss are exported separately by each trainer (`best.pt` under runs/, and
@@ -21,6 +21,7 @@ import json
 import math
 import os
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +32,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINTS = ROOT / "checkpoints"
+OPTIM_FILE = "optim.pt"
 
 
 def lr_at_step(step: int, total: int, base: float, warmup: int = 500, floor: float = 0.05) -> float:
@@ -114,7 +116,11 @@ class RunState:
 
 def save_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, state: RunState,
                     np_rng: np.random.Generator) -> None:
-    atomic_save({"model": model.state_dict(), "opt": _half_moments(opt.state_dict()), "run": state.__dict__,
+    """`path` (weights, run state, RNGs) and `optim.pt` beside it (the moments in bf16, tagged with the step):
+    two files, so that each stays under 50 MB for models up to ~12 M parameters. optim.pt is written first;
+    a sitting killed between the two leaves a pair whose steps differ, which `load_checkpoint` detects."""
+    atomic_save({"opt": _half_moments(opt.state_dict()), "step": state.step}, path.with_name(OPTIM_FILE))
+    atomic_save({"model": model.state_dict(), "run": state.__dict__, "optim_file": OPTIM_FILE,
                  "np_rng": np_rng.bit_generator.state, "torch_rng": torch.get_rng_state()}, path)
 
 
@@ -130,7 +136,16 @@ def load_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimiz
                     np_rng: np.random.Generator) -> RunState:
     ck = torch.load(path, weights_only=False, map_location="cpu")
     model.load_state_dict(ck["model"])
-    opt.load_state_dict(_full_moments(ck["opt"]))
+    if "opt" in ck:  # one-file checkpoints (before optim.pt)
+        opt.load_state_dict(_full_moments(ck["opt"]))
+    else:
+        op = path.with_name(ck.get("optim_file", OPTIM_FILE))
+        o = torch.load(op, weights_only=False, map_location="cpu") if op.exists() else None
+        if o is not None and o["step"] == ck["run"]["step"]:
+            opt.load_state_dict(_full_moments(o["opt"]))
+        else:  # the weights are kept; AdamW starts from zero moments (its own bias correction warms it up)
+            print(f"{op}: {'missing' if o is None else 'from step %d' % o['step']}, not step "
+                  f"{ck['run']['step']}: optimiser moments reset", file=sys.stderr)
     np_rng.bit_generator.state = ck["np_rng"]
     torch.set_rng_state(ck["torch_rng"])
     return RunState(**ck["run"])
