@@ -166,6 +166,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--n-sup", type=int, default=4096)
     ap.add_argument("--lr", type=float, default=4e-4)
+    ap.add_argument("--extend-to", type=int, default=None,
+                    help="lengthen a resumed run's schedule to this many steps (a warm restart of the cosine)")
     ap.add_argument("--warmup", type=int, default=200, help="linear warm-up steps (kept from the checkpoint)")
     ap.add_argument("--kl-weight", type=float, default=1e-5)
     ap.add_argument("--logvar-bias", type=float, default=-8.0)
@@ -197,6 +199,9 @@ def main() -> None:
     if ckpt.exists():
         st = T.load_checkpoint(ckpt, vae, opt, np_rng)
         C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
+        if a.extend_to and a.extend_to > st.total:
+            C.log(log, f"schedule extended from {st.total} to {a.extend_to} steps")
+            st.total = a.extend_to
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run)})
     data, val = WorldGeo(a.data, "train"), WorldGeo(a.data, "val")
