@@ -156,3 +156,44 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
         assert "trained on VAE" in str(e)
     else:
         raise AssertionError("a DiT shipped with a VAE it was not trained on")
+
+
+def _write_geo(root: Path, split: str, items: range, n_surf: int = 8192, n_vol: int = 4096) -> None:
+    """Spheres of radius 0.5-0.8 in the make_world_data.py geo layout (exact SDFs, positive inside)."""
+    rng = np.random.default_rng(items.start + 7)
+    rows = {k: [] for k in ("surf", "near", "near_sdf", "vol", "vol_sdf")}
+    for _ in items:
+        r = rng.uniform(0.5, 0.8)
+        s = _sphere_surface(n_surf, rng, r).astype(np.float32)
+        near = s[:, :3] + rng.normal(size=(n_surf, 3)) * np.where(np.arange(n_surf) < n_surf // 2, 0.01, 0.05)[:, None]
+        vol = rng.uniform(-1.05, 1.05, (n_vol, 3))
+        for k, v in (("surf", s), ("near", near), ("near_sdf", r - np.linalg.norm(near, axis=1)), ("vol", vol),
+                     ("vol_sdf", r - np.linalg.norm(vol, axis=1))):
+            rows[k].append(v.astype(np.float16))
+    (root / split).mkdir(parents=True, exist_ok=True)
+    np.savez(root / split / f"geo_{items.start:07d}.npz", item=np.arange(items.start, items.stop),
+             seed=np.arange(items.start, items.stop), **{k: np.stack(v) for k, v in rows.items()})
+
+
+def test_vae_trainer_runs_resumes_extends_and_exports(tmp_path):
+    data = tmp_path / "data"
+    _write_geo(data, "train", range(0, 3))
+    _write_geo(data, "val", range(0, 2))
+    run, export = tmp_path / "checkpoints" / "vae_v2-s", tmp_path / "export"
+    cmd = [sys.executable, str(TOOLS / "train_vae_v2.py"), "--size", "s", "--total-steps", "2", "--batch", "2",
+           "--val-every", "2", "--val-shapes", "2", "--threads", "1", "--data", str(data), "--run", str(run),
+           "--export", str(export), "--warmup", "1"]
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
+    ck = torch.load(run / "ckpt.pt", weights_only=False)
+    assert ck["run"]["step"] == 2 and ck["run"]["total"] == 2 and (run / "optim.pt").is_file()
+    assert ck["run"]["cursor"] == {"n": 3, "seed": 0, "epoch": 1, "pos": 1}
+    best = torch.load(export / "best.pt", weights_only=False)
+    from rpg_cli.models.hunyuan.vae import ShapeVAE
+
+    ShapeVAE(**best["params"]).load_state_dict(best["state_dict"])
+    assert best["meta"]["step"] == 2 and 0 < best["params"]["scale_factor"] < 100
+    subprocess.run(cmd + ["--extend-to", "3"], check=True, capture_output=True, env=env)
+    log = (export / "train.log").read_text()
+    assert "resumed at step 2" in log and "extended from 2 to 3" in log
+    assert torch.load(run / "ckpt.pt", weights_only=False)["run"]["step"] == 3

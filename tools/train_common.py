@@ -151,6 +151,14 @@ def load_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimiz
     return RunState(**ck["run"])
 
 
+def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, params, max_norm: float = 1.0) -> None:
+    """One update: gradients of `loss`, clipped to `max_norm` (global L2), then the optimiser's step."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, max_norm)
+    opt.step()
+
+
 class StopFlag:
     """Set by SIGTERM/SIGINT so the loop saves a checkpoint and exits cleanly."""
 

@@ -312,10 +312,7 @@ def main() -> None:
         t = torch.rand(a.batch, generator=gen)
         drop = torch.rand(a.batch, generator=gen) < a.cond_dropout
         loss = flow_loss(model.dit, model.cond, imgs, rays, x1, x0, t, drop, bf16)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
+        T.optimizer_step(opt, loss, model.parameters())
         st.step += 1
         ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
         if st.step % 25 == 0:

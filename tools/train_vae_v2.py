@@ -223,10 +223,7 @@ def main() -> None:
         mode = np_rng.choice(["full", "partial_half", "partial_T"], p=[0.5, 0.35, 0.15])
         batch = make_batch(data.cat, cursor.take(a.batch), np_rng, mode, a.n_sup, pc, T_)
         loss, rec, kl, sign = forward_loss(vae, batch, a.kl_weight, True, not a.fp32)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(vae.parameters(), 1.0)
-        opt.step()
+        T.optimizer_step(opt, loss, vae.parameters())
         st.step += 1
         ema = rec.item() if ema is None else 0.98 * ema + 0.02 * rec.item()
         if st.step % 25 == 0:

@@ -428,10 +428,7 @@ def main() -> None:
         nv = int(np_rng.integers(vmin, vmax + 1))
         b = make_batch(data.cat, cursor.take(a.batch), nv, np_rng)
         L, out = forward_losses(model, b, not a.fp32)
-        opt.zero_grad(set_to_none=True)
-        L["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
+        T.optimizer_step(opt, L["total"], model.parameters())
         st.step += 1
         m = geometry_metrics(out, b)
         cur = 0.5 * (m["point_err"] + m["depthcam_err"])
