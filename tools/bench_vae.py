@@ -127,6 +127,7 @@ def main() -> None:
     ap.add_argument("--dense-check", type=int, default=5)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--groups", default="test,solids,real", help="comma list of the groups to run")
     a = ap.parse_args()
     from rpg_cli.corpus import CATEGORIES, split_seeds
 
@@ -135,7 +136,9 @@ def main() -> None:
     args = {"weights": a.weights, "export": a.export, "resolution": a.resolution, "band": a.band}
     jobs = [("test", f"{fams[i % len(fams)]}:{t0 + i // len(fams)}", args, i < a.dense_check) for i in range(a.test)]
     jobs += [("solids", s, args, False) for s in SOLIDS]
-    jobs += [("real", str(p), args, False) for p in sorted(a.real.iterdir()) if (p / "render_cond").is_dir()]
+    jobs += [("real", str(p), args, False) for p in sorted(a.real.iterdir()) if (p / "render_cond").is_dir()] \
+        if "real" in a.groups else []
+    jobs = [j for j in jobs if j[0] in a.groups.split(",")]
     start = time.perf_counter()
     with mp.get_context("spawn").Pool(a.workers) as pool:
         rows = pool.map(_one, jobs, chunksize=1)

@@ -15,7 +15,7 @@ from rpg_cli.errors import InputError
 
 
 def invert(
-    cloud: Path = typer.Argument(..., help="Point cloud (.ply with optional confidence/normal properties, .npy, .npz), canonical cube [-1,1]³."),
+    cloud: Path = typer.Argument(..., help="Point cloud (.ply with optional confidence/normal properties, .npy, .npz, or a dataset surface.npz with --normalize), canonical cube [-1,1]³."),
     output: Path = typer.Option(..., "-o", "--output", help="Output .npz: Z_noise, α per token, the token split and the parameters."),
     mesh: Optional[Path] = typer.Option(None, "--mesh", help="Also denoise and extract this mesh (.glb/.obj/.ply/.stl)."),
     conf: Optional[Path] = typer.Option(None, "--conf", help="Per-point confidence (.npy, one value per point)."),
