@@ -92,3 +92,13 @@ def test_a_stale_optimiser_file_resets_the_moments_not_the_weights(tmp_path, cap
     st = T.load_checkpoint(tmp_path / "ckpt.pt", m2, o2, np.random.default_rng(1))
     assert st.step == 5 and torch.equal(m2.weight, model.weight) and not o2.state_dict()["state"]
     assert "moments reset" in capsys.readouterr().err
+
+
+def test_bf16_autocast_only_where_the_cpu_has_native_bf16(monkeypatch, tmp_path, capsys):
+    log = tmp_path / "train.log"
+    monkeypatch.setenv("RPG_CPU_FLAGS", "avx2 fma")  # an AVX2-only CPU: torch would emulate bf16
+    assert T.use_bf16_autocast(False, log) is False
+    assert "no native bf16" in capsys.readouterr().err and "training in fp32" in log.read_text()
+    monkeypatch.setenv("RPG_CPU_FLAGS", "avx2 amx_bf16")
+    assert T.use_bf16_autocast(False, log) is True
+    assert T.use_bf16_autocast(True, log) is False  # --fp32 wins

@@ -151,6 +151,25 @@ def load_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimiz
     return RunState(**ck["run"])
 
 
+def use_bf16_autocast(fp32_flag: bool, log: Path | None = None) -> bool:
+    """Whether a trainer runs bf16 autocast: not when `--fp32` is given, nor on a CPU without native bf16
+    arithmetic (AVX512-BF16 / AMX; `rpg_cli.models.precision.cpu_native`), where torch emulates bf16 and a
+    step is ~10x slower than in fp32 (measured: DiT v2-s, batch 16, 2 threads on an AVX2-only EPYC:
+    71 s/step bf16, 6.7 s/step fp32)."""
+    from rpg_cli.models.precision import cpu_native
+
+    if fp32_flag:
+        return False
+    if not cpu_native("bf16"):
+        msg = "this CPU has no native bf16 arithmetic (AVX512-BF16 / AMX): training in fp32"
+        print(msg, file=sys.stderr, flush=True)
+        if log is not None:
+            with open(log, "a") as fh:
+                fh.write(time.strftime("%H:%M:%S ") + msg + "\n")
+        return False
+    return True
+
+
 def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, params, max_norm: float = 1.0) -> None:
     """One update: gradients of `loss`, clipped to `max_norm` (global L2), then the optimiser's step."""
     opt.zero_grad(set_to_none=True)

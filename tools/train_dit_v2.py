@@ -233,6 +233,8 @@ def main() -> None:
     ap.add_argument("--vae", type=Path, default=None, help="a v2 VAE export (runs/vae_v2-<size>/best.pt)")
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--total-steps", type=int, default=20000, help="schedule length (kept from the checkpoint)")
+    ap.add_argument("--extend-to", type=int, default=None,
+                    help="lengthen a resumed run's schedule to this many steps (the cosine is recomputed from here)")
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--lr", type=float, default=4e-4)
@@ -254,7 +256,7 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
-    bf16 = not a.fp32
+    bf16 = a.bf16 = T.use_bf16_autocast(a.fp32)
     run = a.run or T.CHECKPOINTS / f"dit_v2-{a.size}"
     export_dir = a.export or C.RUNS / run.name
     export_dir.mkdir(parents=True, exist_ok=True)
@@ -280,6 +282,9 @@ def main() -> None:
         C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
         if st.args.get("vae_tag") != vae_tag(a.vae):
             raise SystemExit(f"{ckpt}: trained on VAE {st.args.get('vae_tag')}, but {a.vae} is {vae_tag(a.vae)}")
+        if a.extend_to and a.extend_to > st.total:
+            C.log(log, f"schedule extended from {st.total} to {a.extend_to} steps")
+            st.total = a.extend_to
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
                                                    "vae": str(a.vae), "vae_tag": vae_tag(a.vae)})
@@ -339,7 +344,7 @@ def export(model: Pair, params: dict, path: Path, a, vx: dict, st: T.RunState, t
     T.atomic_save({"dit_params": params, "dino_config": DINO_V2, "image_size": IMAGE_SIZE,
                    "dit": model.dit.state_dict(), "conditioner": model.cond.state_dict(),
                    "meta": {"step": st.step, "val": st.best_val, "size": a.size, "wall_s": timer.elapsed(),
-                            "shapes": shapes, "bf16": not a.fp32, "cond_dropout": a.cond_dropout,
+                            "shapes": shapes, "bf16": a.bf16, "cond_dropout": a.cond_dropout,
                             "views_per_sample": f"1-{MAX_VIEWS}", "vae": str(a.vae), "vae_tag": vae_tag(a.vae),
                             "vae_meta": vx.get("meta", {})}}, path)
 

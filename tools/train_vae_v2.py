@@ -180,6 +180,7 @@ def main() -> None:
     ap.add_argument("--export", type=Path, default=None, help="best.pt and train.log folder (default runs/<run name>)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
+    a.bf16 = T.use_bf16_autocast(a.fp32)
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     run = a.run or T.CHECKPOINTS / f"vae_v2-{a.size}"
@@ -211,7 +212,7 @@ def main() -> None:
     cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(data), seed=a.seed)
     n_params = sum(p.numel() for p in vae.parameters())
     C.log(log, f"size {a.size}: {n_params / 1e6:.2f} M parameters, {len(data)} train / {len(val)} val shapes, "
-               f"bf16 {not a.fp32}")
+               f"bf16 {a.bf16}")
     pc, T_ = params["pc_size"], params["num_latents"]
     stop, timer = T.StopFlag(), T.Timer(a.minutes * 60, st.elapsed)
     ema = None
@@ -222,7 +223,7 @@ def main() -> None:
             g["lr"] = T.lr_at_step(st.step, st.total, a.lr, st.args.get("warmup", 500))
         mode = np_rng.choice(["full", "partial_half", "partial_T"], p=[0.5, 0.35, 0.15])
         batch = make_batch(data.cat, cursor.take(a.batch), np_rng, mode, a.n_sup, pc, T_)
-        loss, rec, kl, sign = forward_loss(vae, batch, a.kl_weight, True, not a.fp32)
+        loss, rec, kl, sign = forward_loss(vae, batch, a.kl_weight, True, a.bf16)
         T.optimizer_step(opt, loss, vae.parameters())
         st.step += 1
         ema = rec.item() if ema is None else 0.98 * ema + 0.02 * rec.item()
@@ -232,14 +233,14 @@ def main() -> None:
         if st.step % a.val_every == 0 or st.step == st.total:
             entry = {"step": st.step, "wall_s": round(timer.elapsed(), 1), "train": ema}
             if len(val):
-                v = validate(vae, val, a.val_shapes, pc, T_, not a.fp32)
+                v = validate(vae, val, a.val_shapes, pc, T_, a.bf16)
                 entry.update(val=v["full"], **{f"val_{k}": x for k, x in v.items()})
                 if v["full"] < st.best_val:
                     st.best_val, st.best_step = v["full"], st.step
-                    std = latent_std(vae, data, pc, T_, not a.fp32)
+                    std = latent_std(vae, data, pc, T_, a.bf16)
                     T.atomic_save({"params": dict(params, scale_factor=1.0 / std), "state_dict": vae.state_dict(),
                                    "meta": {"step": st.step, "val": v, "latent_std": std, "size": a.size,
-                                            "shapes": len(data), "wall_s": timer.elapsed(), "bf16": not a.fp32}},
+                                            "shapes": len(data), "wall_s": timer.elapsed(), "bf16": a.bf16}},
                                   export_dir / "best.pt")
             st.history.append(entry)
             C.log(log, f"eval {entry}")

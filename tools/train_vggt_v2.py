@@ -375,6 +375,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-every", type=int, default=25)
     a = ap.parse_args()
+    a.bf16 = T.use_bf16_autocast(a.fp32)
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     vmin, vmax = parse_views(a.views)
@@ -411,7 +412,7 @@ def main() -> None:
     cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(data), seed=a.seed)
     n_params = sum(p.numel() for p in model.parameters())
     C.log(log, f"size {a.size}: {n_params / 1e6:.2f} M parameters, {len(data)} train / {len(val)} val shapes, "
-               f"{data.views} views each, bf16 {not a.fp32}")
+               f"{data.views} views each, bf16 {a.bf16}")
     stop, timer = T.StopFlag(), T.Timer(a.minutes * 60, st.elapsed)
     ema, t_mark, s_mark = None, time.time(), st.step
 
@@ -427,7 +428,7 @@ def main() -> None:
             g["lr"] = T.lr_at_step(st.step, st.total, a.lr, warmup=a.warmup)
         nv = int(np_rng.integers(vmin, vmax + 1))
         b = make_batch(data.cat, cursor.take(a.batch), nv, np_rng)
-        L, out = forward_losses(model, b, not a.fp32)
+        L, out = forward_losses(model, b, a.bf16)
         T.optimizer_step(opt, L["total"], model.parameters())
         st.step += 1
         m = geometry_metrics(out, b)
@@ -443,13 +444,13 @@ def main() -> None:
         if st.step % a.val_every == 0 or st.step == st.total:
             entry = {"step": st.step, "wall_s": round(timer.elapsed(), 1), "train": ema}
             if len(val):
-                v = validate(model, val, a.val_shapes, not a.fp32)
+                v = validate(model, val, a.val_shapes, a.bf16)
                 entry.update({k if k == "val" else f"val_{k}": x for k, x in v.items()})
                 if v["val"] < st.best_val:
                     st.best_val, st.best_step = v["val"], st.step
                     T.atomic_save({"config": config, "state_dict": model.state_dict(),
                                    "meta": {"step": st.step, "elapsed": timer.elapsed(), "loss_ema": ema,
-                                            "shapes": len(data), "val": v, "size": a.size, "bf16": not a.fp32,
+                                            "shapes": len(data), "val": v, "size": a.size, "bf16": a.bf16,
                                             "views_per_sample": a.views, "init_from": st.args.get("init_from")}},
                                   export_dir / "best.pt")
             st.history.append(entry)
