@@ -62,7 +62,10 @@ FLAT_GOLDEN = {
     "grey": "9e81d4a9a4c85aec9b7dd38133dd32e7b24bf548ff2fe356f770218632abc14a",
     "vcol": "cc4c7772d2a8a0aedffc058137f1a80deca0a85b2e8c8b08cb07c5d04b620346",
     "fcol_flat": "d8bad09e14c30d0f4bd5990f533d217c5d49503039689e9cd64a31f97e283ac8",
-    "ambient_only": "193ba57a22e23ee0f45dedec77f40f2bbd37eca4e9748b09eafceb51964aec5b",
+    # two values: this one config rounds differently on AVX-512 (the Xeon the hashes were made on) and on
+    # an AVX2-only EPYC (measured 2026-12-20; every other config hashes the same on both)
+    "ambient_only": ("193ba57a22e23ee0f45dedec77f40f2bbd37eca4e9748b09eafceb51964aec5b",
+                     "3efd60a8b41e99acf5742858b5a9cdb9873765c7f874f67a5f076aaddd4e37b2"),
     "dirlight": "0e5e1c1452674d7f8c25d831b3821ac8a0329f5b61650c02875c5c3f6f6b63e6",
 }
 
@@ -82,7 +85,8 @@ def test_flat_renders_unchanged():
     for name, kw in cfgs.items():
         out = render_views(v * 0.6, f, cams.K, cams.w2c, 48, 48, appearance=None, **kw)
         h = hashlib.sha256(b"".join(r.rgba.numpy().tobytes() for r in out)).hexdigest()
-        assert h == FLAT_GOLDEN[name], name
+        golden = FLAT_GOLDEN[name]
+        assert h in ((golden,) if isinstance(golden, str) else golden), name
         assert all(r.opaque_depth is None for r in out)
 
 
