@@ -256,11 +256,11 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
-    bf16 = a.bf16 = T.use_bf16_autocast(a.fp32)
     run = a.run or T.CHECKPOINTS / f"dit_v2-{a.size}"
     export_dir = a.export or C.RUNS / run.name
     export_dir.mkdir(parents=True, exist_ok=True)
     log = export_dir / "train.log"
+    bf16 = a.bf16 = T.use_bf16_autocast(a.fp32, log)
     if a.prepare_views:  # independent of the VAE
         views, val_views = WorldViews(a.data, "train", a.max_items), WorldViews(a.data, "val")
         C.log(log, f"DINO inputs cached for {len(views)} train and {len(val_views)} val shapes")

@@ -180,13 +180,13 @@ def main() -> None:
     ap.add_argument("--export", type=Path, default=None, help="best.pt and train.log folder (default runs/<run name>)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
-    a.bf16 = T.use_bf16_autocast(a.fp32)
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     run = a.run or T.CHECKPOINTS / f"vae_v2-{a.size}"
     export_dir = a.export or C.RUNS / run.name
     log = export_dir / "train.log"
     export_dir.mkdir(parents=True, exist_ok=True)
+    a.bf16 = T.use_bf16_autocast(a.fp32, log)
     params = SIZES[a.size]
     vae = ShapeVAE(**params)
     with torch.no_grad():  # a small posterior std from the start, so sampled latents carry the signal

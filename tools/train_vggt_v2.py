@@ -375,7 +375,6 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-every", type=int, default=25)
     a = ap.parse_args()
-    a.bf16 = T.use_bf16_autocast(a.fp32)
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     vmin, vmax = parse_views(a.views)
@@ -383,6 +382,7 @@ def main() -> None:
     export_dir = a.export or C.RUNS / run.name
     export_dir.mkdir(parents=True, exist_ok=True)
     log = export_dir / "train.log"
+    a.bf16 = T.use_bf16_autocast(a.fp32, log)
     config = copy.deepcopy(PRESETS[a.size])
     model = VGGT.from_config(config)
     model.train()
