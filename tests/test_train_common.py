@@ -102,3 +102,32 @@ def test_bf16_autocast_only_where_the_cpu_has_native_bf16(monkeypatch, tmp_path,
     monkeypatch.setenv("RPG_CPU_FLAGS", "avx2 amx_bf16")
     assert T.use_bf16_autocast(False, log) is True
     assert T.use_bf16_autocast(True, log) is False  # --fp32 wins
+
+
+def test_weight_ema_warms_up_averages_and_resumes_only_at_its_step(tmp_path):
+    m = torch.nn.Linear(2, 1)
+    m.register_buffer("count", torch.tensor(3))  # an integer buffer is carried, not averaged
+    with torch.no_grad():
+        m.weight.fill_(0.0)
+    e = T.WeightEMA(m, decay=0.9)
+    with torch.no_grad():
+        m.weight.fill_(1.0)
+    e.update(m)  # first update: decay min(0.9, 1/10) = 0.1, so 90 % of the way to the new weights
+    assert torch.allclose(e.shadow["weight"], torch.full((1, 2), 0.9))
+    for _ in range(200):
+        e.update(m)
+    assert torch.allclose(e.shadow["weight"], torch.ones(1, 2), atol=1e-6) and "count" not in e.shadow
+    with torch.no_grad():
+        m.weight.fill_(5.0)
+    e.update(m)  # warmed up: the full decay
+    assert torch.allclose(e.shadow["weight"], torch.full((1, 2), 1.4))
+    sd = e.state_dict_for(m)
+    assert torch.allclose(sd["weight"], torch.full((1, 2), 1.4)) and sd["count"].item() == 3
+    assert torch.equal(sd["bias"], e.shadow["bias"])
+    e.save(tmp_path / "ema.pt", step=7)
+    fresh = T.WeightEMA(m, decay=0.9)
+    assert not fresh.load(tmp_path / "ema.pt", step=8)  # an average of another step is not taken
+    assert torch.equal(fresh.shadow["weight"], m.weight) and fresh.updates == 0
+    assert fresh.load(tmp_path / "ema.pt", step=7)
+    assert fresh.updates == e.updates and torch.equal(fresh.shadow["weight"], e.shadow["weight"])
+    assert not T.WeightEMA(m, 0.9).load(tmp_path / "missing.pt", step=7)

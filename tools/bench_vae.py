@@ -50,6 +50,11 @@ def load_vae(weights: str | None, export: str | None):
     return model.vae.eval(), read_shape_config(folder).decode_band
 
 
+def band_arg(text: str) -> float | str:
+    """`--band`: a number in the field's units, or 'none'."""
+    return "none" if text.lower() == "none" else float(text)
+
+
 def solid_mesh(name: str):
     from rpg_cli.corpus import sdf as S
     from rpg_cli.corpus.shapes import marching_cubes, sample_grid
@@ -87,7 +92,7 @@ def _one(job) -> dict:
     torch.set_num_threads(1)
     if "vae" not in _MODEL:
         _MODEL["vae"], _MODEL["band"] = load_vae(a["weights"], a["export"])
-    vae, band = _MODEL["vae"], (a["band"] if a["band"] is not None else _MODEL["band"])
+    vae, band = _MODEL["vae"], (_MODEL["band"] if a["band"] is None else None if a["band"] == "none" else a["band"])
     v, f = query_mesh(group, name)
     pts, nrm = sample_mesh_surface(torch.as_tensor(v, dtype=torch.float32), torch.as_tensor(f, dtype=torch.long),
                                    vae.config.pc_size, seed=0)
@@ -123,7 +128,8 @@ def main() -> None:
     ap.add_argument("--families", default="", help="comma list for the test group (default: all)")
     ap.add_argument("--real", type=Path, default=ROOT.parent / "shared" / "data" / "real")
     ap.add_argument("--resolution", type=int, default=256)
-    ap.add_argument("--band", type=float, default=None, help="override the decode band")
+    ap.add_argument("--band", type=band_arg, default=None,
+                    help="override the decode band ('none': the sign-change test alone)")
     ap.add_argument("--dense-check", type=int, default=5)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", type=Path)
@@ -142,7 +148,8 @@ def main() -> None:
     start = time.perf_counter()
     with mp.get_context("spawn").Pool(a.workers) as pool:
         rows = pool.map(_one, jobs, chunksize=1)
-    report: dict = {"model": a.export or a.weights or "rpg-tiny (shipped)", "resolution": a.resolution, "rows": rows}
+    report: dict = {"model": a.export or a.weights or "rpg-tiny (shipped)", "resolution": a.resolution,
+                    "band": a.band, "rows": rows}
     for g in ("test", "solids", "real"):
         rs = [r for r in rows if r["group"] == g]
         if not rs:

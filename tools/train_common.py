@@ -125,11 +125,11 @@ def save_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimiz
 
 
 def save_run(run: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, state: RunState,
-             np_rng: np.random.Generator, title: str) -> None:
-    """The run folder's three files: ckpt.pt, curve.json and curve.png."""
+             np_rng: np.random.Generator, title: str, keys: tuple[str, ...] = ("train", "val")) -> None:
+    """The run folder's three files: ckpt.pt, curve.json and curve.png (the history's `keys` drawn)."""
     save_checkpoint(run / "ckpt.pt", model, opt, state, np_rng)
     write_json(run / "curve.json", state.history)
-    draw_curve(state.history, run / "curve.png", title)
+    draw_curve(state.history, run / "curve.png", title, keys=keys)
 
 
 def load_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer,
@@ -149,6 +149,44 @@ def load_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimiz
     np_rng.bit_generator.state = ck["np_rng"]
     torch.set_rng_state(ck["torch_rng"])
     return RunState(**ck["run"])
+
+
+class WeightEMA:
+    """An exponential moving average of a model's floating-point weights (fp32), for sampling: a diffusion
+    model's averaged weights sample better than its last ones while the learning rate is high. The decay
+    warms up as min(decay, (1 + n) / (10 + n)) over the n updates since the average began, so an average
+    started mid-run (a resumed checkpoint without one) is not anchored to the weights it started from."""
+
+    def __init__(self, model: torch.nn.Module, decay: float) -> None:
+        self.decay, self.updates = decay, 0
+        self.shadow = {k: v.detach().float().clone() for k, v in model.state_dict().items()
+                       if v.dtype.is_floating_point}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        for k, v in model.state_dict().items():
+            if k in self.shadow:
+                self.shadow[k].lerp_(v.detach().float(), 1.0 - d)
+        self.updates += 1
+
+    def state_dict_for(self, model: torch.nn.Module) -> dict[str, torch.Tensor]:
+        """`model`'s state dict with the averaged weights in place of the floating-point ones."""
+        return {k: self.shadow[k].to(v.dtype) if k in self.shadow else v for k, v in model.state_dict().items()}
+
+    def save(self, path: Path, step: int) -> None:
+        atomic_save({"shadow": self.shadow, "updates": self.updates, "decay": self.decay, "step": step}, path)
+
+    def load(self, path: Path, step: int) -> bool:
+        """Take the average saved at `path` if it belongs to checkpoint step `step`; False (and keep the fresh
+        one) otherwise."""
+        if not path.exists():
+            return False
+        e = torch.load(path, weights_only=False, map_location="cpu")
+        if e.get("step") != step or set(e["shadow"]) != set(self.shadow):
+            return False
+        self.shadow, self.updates = e["shadow"], int(e["updates"])
+        return True
 
 
 def use_bf16_autocast(fp32_flag: bool, log: Path | None = None) -> bool:

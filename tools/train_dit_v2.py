@@ -29,6 +29,7 @@ Usage: python tools/train_dit_v2.py --size m --vae runs/vae_v2-m/best.pt --minut
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import sys
 import time
@@ -48,6 +49,7 @@ from rpg_cli.models.hunyuan.vae import ShapeVAE  # noqa: E402
 
 IMAGE_SIZE = 112
 MAX_VIEWS = 4
+EMA_FILE = "ema.pt"
 DINO_V2: dict = dict(C.DINO_CONFIG, hidden_size=128, num_hidden_layers=4, num_attention_heads=4,
                      image_size=IMAGE_SIZE)
 SIZES: dict[str, dict] = {
@@ -249,6 +251,8 @@ def main() -> None:
                     help="latent cache (<split>/<vae tag>/lat_*.pt), shared by runs on the same VAE")
     ap.add_argument("--export", type=Path, default=None, help="best.pt and train.log folder (default runs/<run name>)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ema-decay", type=float, default=0.999,
+                    help="weight EMA for sampling (run/ema.pt; validated beside the raw weights, the better is exported)")
     ap.add_argument("--max-items", type=int, default=None,
                     help="train on the plan's first items only (the shards starting below this item)")
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
@@ -299,6 +303,11 @@ def main() -> None:
         C.log(log, f"prepared: {len(lat)} train and {len(val_lat)} val shapes' latents")
         return
     rows = joined(views, lat)
+    ema_w = T.WeightEMA(model, a.ema_decay)
+    if ema_w.load(run / EMA_FILE, st.step):
+        C.log(log, f"weight EMA resumed ({ema_w.updates} updates)")
+    else:
+        C.log(log, f"weight EMA starts at step {st.step} (decay {a.ema_decay})")
     cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(rows), seed=a.seed)
     cursor.n = len(rows)  # shards written since the last sitting join here (the data set is fixed within one)
     C.log(log, f"size {a.size}: DiT {sum(p.numel() for p in model.dit.parameters()) / 1e6:.2f} M, conditioner "
@@ -318,6 +327,7 @@ def main() -> None:
         drop = torch.rand(a.batch, generator=gen) < a.cond_dropout
         loss = flow_loss(model.dit, model.cond, imgs, rays, x1, x0, t, drop, bf16)
         T.optimizer_step(opt, loss, model.parameters())
+        ema_w.update(model)
         st.step += 1
         ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
         if st.step % 25 == 0:
@@ -327,24 +337,37 @@ def main() -> None:
             entry = {"step": st.step, "wall_s": round(timer.elapsed(), 1), "train": ema}
             if val_lat:
                 entry["val"] = validate(model.dit, model.cond, val_views.cat, val_lat, a.val_shapes, bf16)
-                if entry["val"] < st.best_val:
-                    st.best_val, st.best_step = entry["val"], st.step
-                    export(model, params, export_dir / "best.pt", a, vx, st, timer, len(rows))
+                averaged = copy.deepcopy(model)
+                averaged.load_state_dict(ema_w.state_dict_for(model))
+                entry["val_ema"] = validate(averaged.dit, averaged.cond, val_views.cat, val_lat, a.val_shapes, bf16)
+                best, which = min((entry["val"], model), (entry["val_ema"], averaged), key=lambda x: x[0])
+                if best < st.best_val:
+                    st.best_val, st.best_step = best, st.step
+                    export(which, params, export_dir / "best.pt", a, vx, st, timer, len(rows),
+                           weights="ema" if which is averaged else "raw")
+                del averaged
             st.history.append(entry)
             C.log(log, f"eval {entry}")
             st.elapsed, st.cursor = timer.elapsed(), cursor.state()
-            T.save_run(run, model, opt, st, np_rng, title)
+            save(run, model, opt, st, np_rng, title, ema_w)
     st.elapsed, st.cursor = timer.elapsed(), cursor.state()
-    T.save_run(run, model, opt, st, np_rng, title)
+    save(run, model, opt, st, np_rng, title, ema_w)
     C.log(log, f"stopped at step {st.step} ({'signal' if stop.stop else 'time' if timer.over() else 'done'}), "
                f"best val {st.best_val:.4f} at step {st.best_step}")
 
 
-def export(model: Pair, params: dict, path: Path, a, vx: dict, st: T.RunState, timer: T.Timer, shapes: int) -> None:
+def save(run: Path, model: Pair, opt, st: T.RunState, np_rng, title: str, ema_w: T.WeightEMA) -> None:
+    """The run folder: ckpt.pt + optim.pt + curves, and ema.pt (tagged with the same step)."""
+    ema_w.save(run / EMA_FILE, st.step)
+    T.save_run(run, model, opt, st, np_rng, title, keys=("train", "val", "val_ema"))
+
+
+def export(model: Pair, params: dict, path: Path, a, vx: dict, st: T.RunState, timer: T.Timer, shapes: int,
+           weights: str = "raw") -> None:
     T.atomic_save({"dit_params": params, "dino_config": DINO_V2, "image_size": IMAGE_SIZE,
                    "dit": model.dit.state_dict(), "conditioner": model.cond.state_dict(),
                    "meta": {"step": st.step, "val": st.best_val, "size": a.size, "wall_s": timer.elapsed(),
-                            "shapes": shapes, "bf16": a.bf16, "cond_dropout": a.cond_dropout,
+                            "shapes": shapes, "weights": weights, "bf16": a.bf16, "cond_dropout": a.cond_dropout,
                             "views_per_sample": f"1-{MAX_VIEWS}", "vae": str(a.vae), "vae_tag": vae_tag(a.vae),
                             "vae_meta": vx.get("meta", {})}}, path)
 

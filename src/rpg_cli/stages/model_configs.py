@@ -37,8 +37,9 @@ class ShapeConfigSummary:
     multiview: bool
     guidance: float = 5.0
     """Recommended classifier-free guidance scale (Hunyuan3D-2.1: 5.0)."""
-    decode_band: float = 0.95
-    """|field| below which hierarchical decoding refines a cell (upstream 0.95, in the field's units)."""
+    decode_band: float | None = 0.95
+    """|field| below which hierarchical decoding refines a cell (upstream 0.95, in the field's units); None
+    (`decode_band: null`): the sign-change test alone, for a field that saturates away from the surface."""
     cpu_dtype: str | None = None
     """`rpg.cpu_dtype`: the dtype `--dtype auto` picks on a CPU that runs it natively (None: none recorded)."""
 
@@ -83,11 +84,20 @@ def read_shape_config(folder: str) -> ShapeConfigSummary:
             max_views=int(rpg.get("max_views", 1)),
             multiview=bool(rpg.get("multiview", False)),
             guidance=float(rpg.get("guidance", 5.0)),
-            decode_band=float(rpg.get("decode_band", 0.95)),
+            decode_band=_decode_band(rpg.get("decode_band", 0.95), path),
             cpu_dtype=_cpu_dtype(rpg.get("cpu_dtype"), path),
         )
     except (KeyError, TypeError, ValueError) as e:
         raise WeightsError(f"{path}: not a Hunyuan3D-2.1 config (missing {e})") from None
+
+
+def _decode_band(value: Any, path: Path) -> float | None:
+    """`rpg.decode_band`: a positive number, or null for the sign-change test alone."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise WeightsError(f"{path}: rpg.decode_band must be a positive number or null, got {value!r}")
+    return float(value)
 
 
 def _find(d: Any, key: str) -> Any:
