@@ -122,7 +122,9 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     assert ck["run"]["step"] == 3 and ck["run"]["cursor"] == {"n": 3, "seed": 0, "epoch": 1, "pos": 3}
     # 6 draws over 3 shapes: the second epoch is used up (it wraps at the next draw)
     hist = json.loads((run / "curve.json").read_text())
-    assert [h["step"] for h in hist] == [2, 3] and all(h["val"] > 0 for h in hist)
+    assert [h["step"] for h in hist] == [2, 3] and all(h["val"] > 0 and h["val_ema"] > 0 for h in hist)
+    ema = torch.load(run / "ema.pt", weights_only=False)
+    assert ema["step"] == 3 and ema["updates"] == 3 and set(ema["shadow"]) <= set(ck["model"])
     lat_dirs = list((tmp_path / "lat" / "train").glob("*"))
     assert [p.name for p in lat_dirs] == [td.vae_tag(vae)] and len(list((tmp_path / "lat" / "val").glob("*/lat_*")))
     assert len(lat_dirs) == 1 and len(list(lat_dirs[0].glob("lat_*.pt"))) == 1
@@ -130,8 +132,19 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     assert blob["lat"].shape == (3, 4, 16, 4)  # 3 shapes x 4 quarter turns x T x C
     best = torch.load(export / "best.pt", weights_only=False)
     assert best["meta"]["vae_tag"] == td.vae_tag(vae) and best["dit_params"]["input_size"] == 16
+    assert best["meta"]["weights"] in ("raw", "ema")
     subprocess.run(cmd, check=True, capture_output=True, env=env)
-    assert "resumed at step 3" in (export / "train.log").read_text()
+    log = (export / "train.log").read_text()
+    assert "resumed at step 3" in log and "weight EMA resumed (3 updates)" in log
+
+    # the sample-quality benchmark runs on the same data and scores every shape for each export
+    report = tmp_path / "samples.json"
+    subprocess.run([sys.executable, str(TOOLS / "eval_dit_v2.py"), str(export / "best.pt"), "--vae", str(vae),
+                    "--data", str(data), "--latents", str(tmp_path / "lat"), "--shapes", "2", "--steps", "2",
+                    "--resolution", "16", "--json", str(report)], check=True, capture_output=True, env=env)
+    rep = json.loads(report.read_text())
+    assert rep["shapes"] == 2 and len(rep["ceiling"]) == 2
+    assert [r["item"] for r in rep["exports"][str(export / "best.pt")]["rows"]] == [0, 1]
 
     ship = load_tool("ship_tiny")
     out = ship.ship_shape_v2(vae, export / "best.pt", tmp_path / "shipped")

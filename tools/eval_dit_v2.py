@@ -1,0 +1,146 @@
+"""Sample quality of DiT v2 exports on val shapes of the shape world: what the flow MSE does not say.
+
+For each of the first `--shapes` val shapes that have latents: four of its renders (views 0, 2, 4, 6) with
+their GT cameras, prepared exactly as tools/train_dit_v2.py trains (DINO input cache, Plücker rays in the
+relative canonical frame of the first view), the DiT samples from seeded noise (`--steps` intervals,
+RF-Solver order `--order`, conditional only: guidance 1, as rpg-tiny ships), the VAE decodes the sample
+hierarchically at `--resolution` (sign-change test), and the mesh is scored against the shape's surface
+samples (turned into the same frame): CD-L1 and F@0.1 on 20k points each. Beside it, the VAE ceiling: the
+same decoding of the shape's encoded latent (the DiT's training target). Each export is scored on the
+same shapes, views and noise, so runs and steps compare like for like.
+
+Usage: python tools/eval_dit_v2.py runs/dit_v2-s/best.pt [other.pt ...] --vae checkpoints/vae_v2-s/best.pt
+                                   [--shapes 12] [--steps 25] [--json runs/bench/dit_v2_samples.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import tiny_common as C  # noqa: E402
+import train_dit_v2 as D  # noqa: E402
+from rpg_cli.flow.solvers import sample, uniform_grid  # noqa: E402
+from rpg_cli.geometry.cameras import camera_centers, canonical_yaw_k, rot_y_quarter, transform_cameras  # noqa: E402
+from rpg_cli.geometry.plucker import patch_ray_embedding  # noqa: E402
+from rpg_cli.mesh.marching import extract_mesh  # noqa: E402
+from rpg_cli.mesh.volume import decode_hierarchical  # noqa: E402
+from rpg_cli.metrics.distance import evaluate_points  # noqa: E402
+from rpg_cli.metrics.sampling import sample_surface, subsample  # noqa: E402
+from rpg_cli.models.hunyuan.conditioner import MultiViewConditioner  # noqa: E402
+from rpg_cli.models.hunyuan.dit import ShapeDiT  # noqa: E402
+from rpg_cli.models.hunyuan.velocity import make_velocity  # noqa: E402
+from rpg_cli.models.hunyuan.vae import ShapeVAE  # noqa: E402
+
+VIEWS = (0, 2, 4, 6)
+POINTS = 20_000
+
+
+def condition(views: dict, row: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """One val row -> images [1, V, 3, S, S], rays [1, V, P, 6], quarter turn j of its relative canonical frame."""
+    vs = np.asarray([v for v in VIEWS if v < views["imgs"].shape[1]])
+    w2c = torch.from_numpy(views["w2c"][row, vs])
+    j = (-canonical_yaw_k(camera_centers(w2c[0]))) % 4
+    S = torch.eye(4)
+    S[:3, :3] = rot_y_quarter(j)
+    rays = patch_ray_embedding(torch.from_numpy(views["K"][row, vs]), transform_cameras(w2c, S),
+                               D.IMAGE_SIZE, D.IMAGE_SIZE, D.DINO_V2["patch_size"])
+    imgs = torch.from_numpy(views["imgs"][row, vs].astype(np.float32))
+    return imgs[None], rays[None], int(j)
+
+
+def score(vae: ShapeVAE, z_scaled: torch.Tensor, scale: float, gt: np.ndarray, resolution: int) -> dict:
+    """DiT-space latent [T, C] -> decoded mesh scored against `gt` points [N, 3]."""
+    with torch.no_grad():
+        tokens = vae.decode((z_scaled / scale)[None])
+    vol = decode_hierarchical(vae.sdf_fn(tokens), resolution, band=None)
+    try:
+        v, f = extract_mesh(vol.grid, bounds=1.01)
+        pts, _ = sample_surface(v.numpy(), f.numpy(), POINTS, seed=0)
+    except Exception as e:  # an empty field is a (bad) result
+        return {"cd": float("nan"), "f": 0.0, "error": str(e).splitlines()[0]}
+    m = evaluate_points(pts, gt)
+    return {"cd": m["chamfer_l1"], "f": m["fscore"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("exports", nargs="+", type=Path, help="tools/train_dit_v2.py exports (best.pt)")
+    ap.add_argument("--vae", type=Path, required=True, help="the VAE export the DiT was trained on")
+    ap.add_argument("--data", type=Path, default=C.RUNS / "world")
+    ap.add_argument("--latents", type=Path, default=C.RUNS / "dit_v2_latents")
+    ap.add_argument("--shapes", type=int, default=12)
+    ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--order", type=int, default=2)
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    vx = torch.load(a.vae, weights_only=False)
+    vae = ShapeVAE(**vx["params"]).eval()
+    vae.load_state_dict(vx["state_dict"])
+    scale = float(vx["params"]["scale_factor"])
+    views, geo = D.WorldViews(a.data, "val"), D.GeoSurface(a.data, "val")
+    items = [int(i) for i in views.cat["item"][: a.shapes]]
+    lat = D.latent_table(vae, a.vae, scale, geo, a.latents / "val", False, Path("/dev/null"), set(items))
+    surf = {int(i): s for i, s in zip(geo.cat["item"], geo.cat["surf"])}
+    rows = [r for r in range(len(views.cat["item"])) if int(views.cat["item"][r]) in lat][: a.shapes]
+    cases = []
+    for r in rows:
+        item = int(views.cat["item"][r])
+        imgs, rays, j = condition(views.cat, r)
+        R = rot_y_quarter(j).numpy()
+        gt = subsample(surf[item][:, :3].astype(np.float64) @ R.T, POINTS, seed=0)
+        cases.append((item, imgs, rays, j, gt))
+    report: dict = {"vae": str(a.vae), "shapes": len(cases), "steps": a.steps, "order": a.order,
+                    "resolution": a.resolution, "views": list(VIEWS), "ceiling": [], "exports": {}}
+    t0 = time.perf_counter()
+    for item, _, _, j, gt in cases:
+        report["ceiling"].append({"item": item, **score(vae, lat[item][j].float(), scale, gt, a.resolution)})
+    for path in a.exports:
+        dx = torch.load(path, weights_only=False)
+        if dx["meta"].get("vae_tag") not in (None, D.vae_tag(a.vae)):
+            raise SystemExit(f"{path}: trained on VAE {dx['meta']['vae_tag']}, not {a.vae}")
+        dit = ShapeDiT(**dx["dit_params"]).eval()
+        dit.load_state_dict(dx["dit"])
+        cond = MultiViewConditioner(dx["dino_config"], multiview=True).eval()
+        cond.load_state_dict(dx["conditioner"])
+        rows_out = []
+        for n, (item, imgs, rays, j, gt) in enumerate(cases):
+            with torch.no_grad():
+                v = make_velocity(dit, cond(imgs, rays), guidance=1.0)
+                noise = torch.randn(lat[item][j].shape, generator=torch.Generator().manual_seed(1000 + n))
+                z = sample(v, noise[None], uniform_grid(a.steps), order=a.order)[0]
+            rows_out.append({"item": item, **score(vae, z, scale, gt, a.resolution)})
+        report["exports"][str(path)] = {"step": dx["meta"].get("step"), "val": dx["meta"].get("val"),
+                                        "weights": dx["meta"].get("weights", "raw"), "rows": rows_out}
+    report["seconds"] = round(time.perf_counter() - t0, 1)
+
+    def summary(rs: list[dict]) -> str:
+        cd = np.array([x["cd"] for x in rs])
+        return f"CD-L1 mean {np.nanmean(cd):.4f} median {np.nanmedian(cd):.4f}  F@0.1 {np.mean([x['f'] for x in rs]):.3f}"
+
+    print(f"{len(cases)} val shapes, views {list(VIEWS)}, {a.steps} steps order {a.order}, octree {a.resolution}")
+    print(f"  VAE ceiling (encoded GT latent): {summary(report['ceiling'])}")
+    for path, e in report["exports"].items():
+        print(f"  {path} (step {e['step']}, {e['weights']}, val {e['val']:.4f}): {summary(e['rows'])}")
+    print("  CD-L1 per shape (item: ceiling / " + " / ".join(Path(p).name for p in report["exports"]) + "):")
+    for n, (item, *_rest) in enumerate(cases):
+        cells = [f"{report['ceiling'][n]['cd']:.3f}"] + [f"{e['rows'][n]['cd']:.3f}" for e in report["exports"].values()]
+        print(f"    {item:6d}: " + " / ".join(cells))
+    print(f"{report['seconds']:.0f} s")
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
