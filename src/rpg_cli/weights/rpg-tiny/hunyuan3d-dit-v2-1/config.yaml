@@ -82,7 +82,7 @@ image_processor:
 rpg:
   cpu_dtype: bf16  # --dtype auto on a native-bf16 CPU (tools/bench_dtype.py: same CD/F as fp32, decoding 1.35x faster)
   guidance: 1.0  # recommended CFG scale for rpg-tiny (tools/bench_guidance.py: w = 1 beats 2 and 5)
-  decode_band: 0.5  # field = clamp(10 sdf): refine cells with |sdf| < 0.05 (hierarchical decoding)
+  decode_band: null  # hierarchical decoding refines where the sign changes (tools/bench_vae.py --band none: half the queries of band 0.5, |dCD| < 1e-3)
   multiview: true
   max_views: 4
   image_size: 112
