@@ -28,8 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import tiny_common as C  # noqa: E402
 import train_dit_v2 as D  # noqa: E402
 from rpg_cli.flow.solvers import sample, uniform_grid  # noqa: E402
-from rpg_cli.geometry.cameras import camera_centers, canonical_yaw_k, rot_y_quarter, transform_cameras  # noqa: E402
-from rpg_cli.geometry.plucker import patch_ray_embedding  # noqa: E402
+from rpg_cli.geometry.cameras import rot_y_quarter  # noqa: E402
 from rpg_cli.mesh.marching import extract_mesh  # noqa: E402
 from rpg_cli.mesh.volume import decode_hierarchical  # noqa: E402
 from rpg_cli.metrics.distance import evaluate_points  # noqa: E402
@@ -46,14 +45,8 @@ POINTS = 20_000
 def condition(views: dict, row: int) -> tuple[torch.Tensor, torch.Tensor, int]:
     """One val row -> images [1, V, 3, S, S], rays [1, V, P, 6], quarter turn j of its relative canonical frame."""
     vs = np.asarray([v for v in VIEWS if v < views["imgs"].shape[1]])
-    w2c = torch.from_numpy(views["w2c"][row, vs])
-    j = (-canonical_yaw_k(camera_centers(w2c[0]))) % 4
-    S = torch.eye(4)
-    S[:3, :3] = rot_y_quarter(j)
-    rays = patch_ray_embedding(torch.from_numpy(views["K"][row, vs]), transform_cameras(w2c, S),
-                               D.IMAGE_SIZE, D.IMAGE_SIZE, D.DINO_V2["patch_size"])
-    imgs = torch.from_numpy(views["imgs"][row, vs].astype(np.float32))
-    return imgs[None], rays[None], int(j)
+    imgs, rays, j = D.view_condition(views, row, vs)
+    return imgs[None], rays[None], j
 
 
 def score(vae: ShapeVAE, z_scaled: torch.Tensor, scale: float, gt: np.ndarray, resolution: int) -> dict:

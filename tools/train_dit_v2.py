@@ -165,6 +165,18 @@ def latent_table(vae: ShapeVAE, vae_file: Path, scale: float, geo: GeoSurface, c
     return out
 
 
+def view_condition(views: dict, row: int, vs: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Views `vs` of one row -> images [V, 3, S, S], rays [V, P, 6] in the relative canonical frame of the first
+    view, and the quarter turn j about Y that takes the world there (latent turn j is the matching target)."""
+    w2c = torch.from_numpy(views["w2c"][row, vs])
+    j = (-canonical_yaw_k(camera_centers(w2c[0]))) % 4
+    S = torch.eye(4)
+    S[:3, :3] = rot_y_quarter(j)
+    rays = patch_ray_embedding(torch.from_numpy(views["K"][row, vs]), transform_cameras(w2c, S),
+                               IMAGE_SIZE, IMAGE_SIZE, DINO_V2["patch_size"])
+    return torch.from_numpy(views["imgs"][row, vs].astype(np.float32)), rays, int(j)
+
+
 def sample_condition(views: dict, rows: np.ndarray, lat: dict[int, torch.Tensor], n_views: int,
                      rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """-> images [B, V, 3, S, S], rays [B, V, P, 6], target latents [B, T, C] in the relative canonical frame."""
@@ -173,14 +185,9 @@ def sample_condition(views: dict, rows: np.ndarray, lat: dict[int, torch.Tensor]
     for r in rows:
         vs = np.sort(rng.choice(total, n_views, replace=False)) if n_views < total else np.arange(total)
         vs = rng.permutation(vs)
-        w2c = torch.from_numpy(views["w2c"][r, vs])
-        k = canonical_yaw_k(camera_centers(w2c[0]))
-        j = (-k) % 4
-        S = torch.eye(4)
-        S[:3, :3] = rot_y_quarter(j)
-        rays.append(patch_ray_embedding(torch.from_numpy(views["K"][r, vs]), transform_cameras(w2c, S),
-                                        IMAGE_SIZE, IMAGE_SIZE, DINO_V2["patch_size"]))
-        imgs.append(torch.from_numpy(views["imgs"][r, vs].astype(np.float32)))
+        img, ray, j = view_condition(views, r, vs)
+        imgs.append(img)
+        rays.append(ray)
         lats.append(lat[int(views["item"][r])][j].float())
     return torch.stack(imgs), torch.stack(rays), torch.stack(lats)
 
