@@ -26,5 +26,5 @@ def test_decode_band_number_null_or_refused(tmp_path):
     assert read_shape_config(folder_with(tmp_path, "a", decode_band=0.25)).decode_band == 0.25
     # null: hierarchical decoding refines by the sign-change test alone
     assert read_shape_config(folder_with(tmp_path, "b", decode_band=None)).decode_band is None
-    with pytest.raises(WeightsError, match=r"config.yaml: rpg.decode_band must be a positive number or null, got -1"):
+    with pytest.raises(WeightsError, match=r"^\S*config.yaml: rpg.decode_band must be a positive number or null, got -1$"):
         read_shape_config(folder_with(tmp_path, "c", decode_band=-1))

@@ -87,6 +87,8 @@ def read_shape_config(folder: str) -> ShapeConfigSummary:
             decode_band=_decode_band(rpg.get("decode_band", 0.95), path),
             cpu_dtype=_cpu_dtype(rpg.get("cpu_dtype"), path),
         )
+    except WeightsError:  # already names the file and the field
+        raise
     except (KeyError, TypeError, ValueError) as e:
         raise WeightsError(f"{path}: not a Hunyuan3D-2.1 config (missing {e})") from None
 
