@@ -146,7 +146,8 @@ def _write_shards(root: Path, split: str, items: range, size: int = 112) -> None
     rgba = np.concatenate([rgb + 200, np.full(rgb.shape[:-1] + (1,), 255, np.uint8)], -1)
     np.savez(root / split / f"views_{items.start:07d}.npz", rgba=rgba, depth=np.stack([r[1] for r in rows]).astype(np.float16),
              K=np.stack([r[2] for r in rows]), w2c=np.stack([r[3] for r in rows]), item=np.arange(items.start, items.stop),
-             seed=np.arange(items.start, items.stop), family=np.array(["sphere"] * len(items)))
+             seed=np.arange(items.start, items.stop), family=np.array(["sphere"] * len(items)),
+             camera_seed=np.arange(items.start, items.stop) + 11)
 
 
 def test_trainer_runs_resumes_and_exports(tmp_path):
@@ -184,3 +185,26 @@ def test_testset_is_fifty_test_shapes_across_families():
     assert len(ts.TEST_SET) == 50 and len(set(fams)) == 50 and set(fams) <= set(CATEGORIES)
     assert all(split_of(s) == "test" for _, s in ts.TEST_SET)
     assert not {s for _, s in ts.TEST_SET} & {200001, 200002, 200003, 200004}  # the shipped examples
+
+
+def test_world_items_of_one_seed_get_their_own_cameras():
+    """The world plan gives every family the same seeds; the cameras must still differ per item (the first
+    world renders drew them from the seed alone: 28 camera rigs for 1,500 shapes)."""
+    mwd = load_tool("make_world_data")
+    a, b = mwd.camera_seed("chair", 1000), mwd.camera_seed("table", 1000)
+    assert a != b and a == mwd.camera_seed("chair", 1000) and mwd.camera_seed("chair", 1001) not in (a, b)
+    from rpg_cli.render.protocols import bench_cameras
+
+    assert not torch.allclose(bench_cameras(4, 64, a).w2c, bench_cameras(4, 64, b).w2c)
+
+
+def test_trainer_refuses_views_shards_without_per_item_cameras(tmp_path):
+    data = tmp_path / "data"
+    _write_shards(data, "train", range(0, 2))
+    f = data / "train" / "views_0000000.npz"
+    with np.load(f) as d:
+        old = {k: d[k] for k in d.files if k != "camera_seed"}
+    np.savez(f, **old)
+    tv = load_tool("train_vggt_v2")
+    with pytest.raises(SystemExit, match="views_0000000.npz: written without per-item cameras"):
+        tv.WorldViews(data, "train")

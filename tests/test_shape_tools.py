@@ -52,7 +52,8 @@ def _write_data(root: Path, split: str, items: range, views: int = 4, size: int 
     w2c = np.stack([[_look_at(np.array([3 * math.sin(a), 1.0, 3 * math.cos(a)]))
                      for a in rng.uniform(0, 2 * math.pi, views)] for _ in items])
     np.savez(out / f"views_{items.start:07d}.npz", rgba=rgba, depth=depth, K=K, w2c=w2c.astype(np.float32),
-             item=np.arange(items.start, items.stop), seed=np.arange(items.start, items.stop) + 100)
+             item=np.arange(items.start, items.stop), seed=np.arange(items.start, items.stop) + 100,
+             camera_seed=np.arange(items.start, items.stop) + 7)
 
 
 def _tiny_vae(path: Path) -> None:

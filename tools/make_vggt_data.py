@@ -43,15 +43,18 @@ def v1_category(seed: int) -> str:
 
 
 def shape_views(seed: int, views: int, size: int, resolution: int, family: str | None = None,
-                appearance: bool = False, recon: int = RECON) -> dict[str, np.ndarray]:
-    """One shape's views cut to `recon`² (CA-VGGT's input size) as the segment stage cuts them."""
+                appearance: bool = False, recon: int = RECON, camera_seed: int | None = None) -> dict[str, np.ndarray]:
+    """One shape's views cut to `recon`² (CA-VGGT's input size) as the segment stage cuts them.
+
+    The `bench` cameras are drawn with `camera_seed` (default `seed`: v1's seeds name one shape each; a data
+    set that reuses a seed across families must give every item its own camera seed)."""
     family = family or v1_category(seed)
     shape = make_shape(family, seed)
     v, f = shape.mesh(resolution)
     colors = shape.vertex_colors(v)
     world, _, _ = normalise_world(yup_to_world(torch.as_tensor(v, dtype=torch.float32)))
     f = torch.as_tensor(f, dtype=torch.long)
-    cams = bench_cameras(views=views, size=size, seed=seed)
+    cams = bench_cameras(views=views, size=size, seed=seed if camera_seed is None else camera_seed)
     if appearance:  # the shape's seeded materials and lights, moved to the dataset world as `rpg render` does
         from dataclasses import replace
 
@@ -77,7 +80,8 @@ def shape_views(seed: int, views: int, size: int, resolution: int, family: str |
     w2c = transform_cameras(cams.w2c, DATASET_TO_CANONICAL)
     return dict(rgba=np.stack(rgba), depth=(depth * 2.0).numpy().astype(np.float16),  # canonical units
                 K=K.numpy().astype(np.float32), w2c=w2c.numpy().astype(np.float32),
-                seed=np.int64(seed), family=np.str_(family))
+                seed=np.int64(seed), camera_seed=np.int64(seed if camera_seed is None else camera_seed),
+                family=np.str_(family))
 
 
 def main() -> None:

@@ -16,7 +16,8 @@ Shard `geo_<first item:07d>.npz` holds `--shard-size` consecutive items (arrays 
     vol_sdf  [U]     float16
     item     []      int64    the plan index; seed [] int64; family [] str
 With `--views V`, shard `views_<first item:07d>.npz` holds the CA-VGGT renders of the same items exactly as
-the pipeline sees them (tools/make_vggt_data.py's procedure, `bench` protocol, seeded per shape), with
+the pipeline sees them (tools/make_vggt_data.py's procedure, `bench` protocol, cameras seeded per item by
+`camera_seed(family, seed)`, recorded as `camera_seed`), with
 the shape's appearance when `--appearance` is given (materials, textures, gloss, glass: seeded per shape),
 cut to `--recon-size`² (112 default; write other sizes into another `--out`).
 
@@ -32,6 +33,7 @@ Usage: python tools/make_world_data.py --split train --count 20000 --out runs/wo
 from __future__ import annotations
 
 import argparse
+import hashlib
 import io
 import json
 import multiprocessing as mp
@@ -107,11 +109,19 @@ def _save(path: Path, items: list[dict[str, np.ndarray]]) -> int:
     return len(buf.getvalue())
 
 
+def camera_seed(family: str, seed: int) -> int:
+    """The seed of one item's `bench` cameras. The plan gives every family the same seeds, so the seed
+    alone would hand all the families of a seed one camera rig (the first world renders had 28 rigs for
+    1,500 shapes); (family, seed) names the item."""
+    return int.from_bytes(hashlib.sha256(f"{family}:{seed}".encode()).digest()[:4], "little")
+
+
 def _views(family: str, seed: int, n_views: int, appearance: bool, recon: int = 112) -> dict[str, np.ndarray]:
     sys.path.insert(0, str(ROOT / "tools"))
     from make_vggt_data import shape_views  # noqa: E402  (tools/ is not a package)
 
-    return shape_views(seed, n_views, 256, 96, family=family, appearance=appearance, recon=recon)
+    return shape_views(seed, n_views, 256, 96, family=family, appearance=appearance, recon=recon,
+                       camera_seed=camera_seed(family, seed))
 
 
 def _work(job) -> tuple[str, int, float]:

@@ -315,6 +315,16 @@ class ShardSet:
         return int(self.cat["item"].shape[0]) if self.cat else 0
 
 
+def require_item_cameras(npz) -> None:
+    """SystemExit (not swallowed by `ShardSet.refresh`) for a views shard written before every item had its
+    own cameras: those shards reuse one camera rig for all the families of a seed (tools/make_world_data.py
+    `camera_seed`), a rig set too small to learn cameras from."""
+    if "camera_seed" not in npz.files:
+        name = getattr(getattr(npz, "fid", None), "name", "a views shard")
+        raise SystemExit(f"{name}: written without per-item cameras (no 'camera_seed'); regenerate the views "
+                         "with tools/make_world_data.py into a new --out")
+
+
 class Timer:
     def __init__(self, budget_s: float, already: float = 0.0) -> None:
         self.t0 = time.time() - already

@@ -76,6 +76,7 @@ class WorldViews(T.ShardSet):
     kind = "views"
 
     def arrays(self, npz) -> dict[str, np.ndarray]:
+        T.require_item_cameras(npz)
         cache = self.dir / f"dino{IMAGE_SIZE}_{Path(npz.fid.name).name}" if hasattr(npz, "fid") else None
         if cache is not None and cache.exists():
             with np.load(cache) as c:

@@ -115,6 +115,7 @@ class WorldViews(T.ShardSet):
     kind = "views"
 
     def arrays(self, d) -> dict[str, np.ndarray]:
+        T.require_item_cameras(d)
         return {"rgb": np.ascontiguousarray(d["rgba"][..., :3]), "depth": d["depth"],
                 "K": d["K"].astype(np.float32), "w2c": d["w2c"].astype(np.float32), "item": d["item"],
                 "family": d["family"]}
