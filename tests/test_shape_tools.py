@@ -124,6 +124,7 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     # 6 draws over 3 shapes: the second epoch is used up (it wraps at the next draw)
     hist = json.loads((run / "curve.json").read_text())
     assert [h["step"] for h in hist] == [2, 3] and all(h["val"] > 0 and h["val_ema"] > 0 for h in hist)
+    assert all(h["val_ema_uncond"] > 0 and h["val_ema_uncond"] != h["val_ema"] for h in hist)  # the zeroed context differs
     ema = torch.load(run / "ema.pt", weights_only=False)
     assert ema["step"] == 3 and ema["updates"] == 3 and set(ema["shadow"]) <= set(ck["model"])
     lat_dirs = list((tmp_path / "lat" / "train").glob("*"))

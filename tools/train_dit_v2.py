@@ -203,14 +203,16 @@ def flow_loss(dit: ShapeDiT, cond: MultiViewConditioner, imgs, rays, x1, x0, t, 
 
 
 @torch.no_grad()
-def validate(dit, cond, views: dict, lat: dict, n: int, bf16: bool) -> float:
-    """Flow MSE on the first n val items: 4 views, t on a fixed grid, fixed noise."""
+def validate(dit, cond, views: dict, lat: dict, n: int, bf16: bool, uncond: bool = False) -> float | tuple[float, float]:
+    """Flow MSE on the first n val items: 4 views, t on a fixed grid, fixed noise. With `uncond`, also the
+    MSE of the same draws with the context zeroed (CFG's unconditional branch) -> (conditional, unconditional):
+    their difference is what the images and rays buy the DiT."""
     dit.eval()
     cond.eval()
     rng = np.random.default_rng(4321)
     gen = torch.Generator().manual_seed(4321)
     rows = [r for r in range(len(views["item"])) if int(views["item"][r]) in lat][:n]
-    losses = []
+    losses, losses_u = [], []
     for s0 in range(0, len(rows), 8):
         rr = np.asarray(rows[s0:s0 + 8])
         imgs, rays, x1 = sample_condition(views, rr, lat, MAX_VIEWS, rng)
@@ -219,9 +221,12 @@ def validate(dit, cond, views: dict, lat: dict, n: int, bf16: bool) -> float:
             t = torch.full((len(rr),), t_val)
             drop = torch.zeros(len(rr), dtype=torch.bool)
             losses.append(flow_loss(dit, cond, imgs, rays, x1, x0, t, drop, bf16).item() * len(rr))
+            if uncond:
+                losses_u.append(flow_loss(dit, cond, imgs, rays, x1, x0, t, ~drop, bf16).item() * len(rr))
     dit.train()
     cond.train()
-    return sum(losses) / (3 * max(len(rows), 1))
+    den = 3 * max(len(rows), 1)
+    return (sum(losses) / den, sum(losses_u) / den) if uncond else sum(losses) / den
 
 
 def joined(views: T.ShardSet, lat: dict) -> np.ndarray:
@@ -347,7 +352,8 @@ def main() -> None:
                 entry["val"] = validate(model.dit, model.cond, val_views.cat, val_lat, a.val_shapes, bf16)
                 averaged = copy.deepcopy(model)
                 averaged.load_state_dict(ema_w.state_dict_for(model))
-                entry["val_ema"] = validate(averaged.dit, averaged.cond, val_views.cat, val_lat, a.val_shapes, bf16)
+                entry["val_ema"], entry["val_ema_uncond"] = validate(averaged.dit, averaged.cond, val_views.cat, val_lat,
+                                                                     a.val_shapes, bf16, uncond=True)
                 best, which = min((entry["val"], model), (entry["val_ema"], averaged), key=lambda x: x[0])
                 if best < st.best_val:
                     st.best_val, st.best_step = best, st.step
@@ -367,7 +373,7 @@ def main() -> None:
 def save(run: Path, model: Pair, opt, st: T.RunState, np_rng, title: str, ema_w: T.WeightEMA) -> None:
     """The run folder: ckpt.pt + optim.pt + curves, and ema.pt (tagged with the same step)."""
     ema_w.save(run / EMA_FILE, st.step)
-    T.save_run(run, model, opt, st, np_rng, title, keys=("train", "val", "val_ema"))
+    T.save_run(run, model, opt, st, np_rng, title, keys=("train", "val", "val_ema", "val_ema_uncond"))
 
 
 def export(model: Pair, params: dict, path: Path, a, vx: dict, st: T.RunState, timer: T.Timer, shapes: int,
