@@ -172,6 +172,15 @@ def test_trainer_runs_resumes_and_exports(tmp_path):
 
     VGGT.from_config(best["config"]).load_state_dict(best["state_dict"])
     assert best["config"]["rpg"]["kind"] == "ca-vggt" and best["meta"]["step"] in (2, 3)
+    ship = _tool("ship_tiny")
+    out = ship.ship_vggt(tmp_path / "export" / "best.pt", tmp_path / "shipped")
+    shipped = json.loads((out / "config.json").read_text())["rpg"]
+    assert shipped["training"]["generation"] == "v2" and shipped["training"]["trainer"] == "tools/train_vggt_v2.py"
+    assert shipped["training"]["steps"] == best["meta"]["step"]
+    assert shipped["points_from"] == json.loads((ship.VGGT_DIR / "config.json").read_text())["rpg"]["points_from"]
+    from rpg_cli.models.vggt.vggt import from_pretrained
+
+    assert from_pretrained(out).kind == "ca-vggt"
     subprocess.run(cmd, check=True, capture_output=True, env=env)
     log = (tmp_path / "export" / "train.log").read_text()
     assert "resumed at step 3" in log and torch.load(run / "ckpt.pt", weights_only=False)["run"]["step"] == 3

@@ -166,27 +166,39 @@ def _tag(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
 
 
-def ship_vggt(export: Path | None = None) -> None:
+def ship_vggt(export: Path | None = None, out: Path = VGGT_DIR) -> Path:
+    """A CA-VGGT trainer export -> the official VGGT layout in `out` (default: the shipped rpg-tiny folder).
+    v1 exports (tools/train_vggt.py) record the legacy corpus; v2 exports (tools/train_vggt_v2.py, their
+    meta has `size`) the shape world and the run's own views per sample."""
     from rpg_cli.models.vggt.vggt import VGGT, from_pretrained, save_pretrained
 
     vx = torch.load(export or C.RUNS / "vggt" / "export.pt", weights_only=False)
     cfg = json.loads(json.dumps(vx["config"]))
     meta = vx["meta"]
-    cfg["rpg"] = {"kind": "ca-vggt", "max_views": 8, "image_size": int(cfg.get("img_size", C.VGGT_IMAGE_SIZE)),
-                  "preprocess_mode": "object",
-                  "training": {**CORPUS, "steps": int(meta["step"]), "wall_s": round(float(meta["elapsed"]), 1),
+    v2 = "size" in meta
+    lineage = ({"generation": "v2", "corpus": "rpg_cli.corpus (shape world)", "trainer": "tools/train_vggt_v2.py",
+                "data": "tools/make_world_data.py --views --appearance (bench protocol, cameras per item)",
+                "size": meta["size"], "init_from": meta.get("init_from"),
+                "val": {k: round(float(v), 4) for k, v in (meta.get("val") or {}).items()},
+                "bf16_autocast": bool(meta.get("bf16", False))} if v2 else CORPUS)
+    cfg["rpg"] = {**(cfg.get("rpg") or {}), "kind": "ca-vggt", "max_views": 8,
+                  "image_size": int(cfg.get("img_size", C.VGGT_IMAGE_SIZE)), "preprocess_mode": "object",
+                  "training": {**lineage, "steps": int(meta["step"]), "wall_s": round(float(meta["elapsed"]), 1),
                                "final_loss_ema": round(float(meta["loss_ema"]), 5), "shapes": int(meta["shapes"]),
-                               "views_per_sample": "1-6", **meta.get("stages", {})}}
-    old_cfg = VGGT_DIR / "config.json"
-    if old_cfg.exists():  # keep rpg keys others added; ours take precedence
+                               "views_per_sample": str(meta.get("views_per_sample", "1-6")),
+                               **meta.get("stages", {})}}
+    out = Path(out)
+    old_cfg = out / "config.json" if (out / "config.json").exists() else VGGT_DIR / "config.json"
+    if old_cfg.exists():  # keep the rpg keys others added (point source, mask refine, dtype); ours take precedence
         prev = json.loads(old_cfg.read_text()).get("rpg") or {}
         cfg["rpg"] = {**{k: v for k, v in prev.items() if k not in cfg["rpg"]}, **cfg["rpg"]}
     model = VGGT.from_config(cfg)
     model.load_state_dict(vx["state_dict"])
-    save_pretrained(model, VGGT_DIR, config=cfg)
-    m = from_pretrained(VGGT_DIR)
+    save_pretrained(model, out, config=cfg)
+    m = from_pretrained(out)
     assert m.kind == "ca-vggt"
-    _merge_training_json(VGGT_DIR / "training.json", "training", cfg["rpg"]["training"])
+    _merge_training_json(out / "training.json", "training", cfg["rpg"]["training"])
+    return out
 
 
 if __name__ == "__main__":
@@ -197,5 +209,5 @@ if __name__ == "__main__":
     if what in ("shape", "all"):
         ship_shape()
     vggt_export = Path(sys.argv[2]) if len(sys.argv) > 2 else C.RUNS / "vggt" / "export.pt"
-    if what in ("vggt", "all") and vggt_export.exists():
-        ship_vggt(vggt_export)
+    if what in ("vggt", "all") and vggt_export.exists():  # ship_tiny.py vggt EXPORT [OUT]
+        ship_vggt(vggt_export, Path(sys.argv[3]) if len(sys.argv) > 3 else VGGT_DIR)
