@@ -217,3 +217,41 @@ def test_trainer_refuses_views_shards_without_per_item_cameras(tmp_path):
     tv = load_tool("train_vggt_v2")
     with pytest.raises(SystemExit, match="views_0000000.npz: written without per-item cameras"):
         tv.WorldViews(data, "train")
+
+
+def _box_points(half=(1.0, 0.3, 0.5), yaw_deg: float = 0.0, tilt_deg: float = 0.0, n: int = 4000) -> np.ndarray:
+    """Points on the faces of a box of half-extents `half`, turned `yaw_deg` about Y after `tilt_deg` about X."""
+    rng = np.random.default_rng(0)
+    h = np.asarray(half)
+    p = rng.uniform(-1, 1, (n, 3)) * h
+    k = np.arange(n) % 3
+    p[np.arange(n), k] = np.where(rng.uniform(size=n) < 0.5, -1, 1) * h[k]
+    a, b = math.radians(yaw_deg), math.radians(tilt_deg)
+    Ry = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    Rx = np.array([[1, 0, 0], [0, math.cos(b), -math.sin(b)], [0, math.sin(b), math.cos(b)]])
+    return p @ (Ry @ Rx).T
+
+
+def test_yaw_alignment_ratio_tells_posed_shapes_from_turned_ones():
+    """1 for an axis-aligned box, also after a quarter turn or a tilt about X (its X edges still show the
+    turn about Y); above 1.1 when turned 10° or 30° about Y, tilted or not; 1 for a shape symmetric about Y
+    (a sphere's visible points)."""
+    r = tv.yaw_alignment_ratio
+    assert r(_box_points()) == pytest.approx(1.0, abs=0.02)
+    assert r(_box_points(yaw_deg=90.0)) == pytest.approx(1.0, abs=0.02)
+    assert r(_box_points(tilt_deg=35.0)) == pytest.approx(1.0, abs=0.02)
+    assert min(r(_box_points(yaw_deg=10.0)), r(_box_points(yaw_deg=30.0)), r(_box_points(yaw_deg=30.0, tilt_deg=35.0))) > 1.1
+    rgb, depth, K, w2c = sphere_views([0.0, 90.0, 180.0, 270.0])
+    pts = tv.visible_points(depth, K, w2c)
+    assert np.allclose(np.linalg.norm(pts, axis=1), 0.8, atol=1e-3)  # the unprojection lands on the sphere
+    assert r(pts) < 1.05
+
+
+def test_canonical_rows_keep_the_shapes_under_the_ratio():
+    class D:
+        cat = {"yaw_ratio": np.array([1.0, 1.3, 1.05, 2.0], np.float32)}
+
+        def __len__(self):
+            return 4
+
+    assert tv.canonical_rows(D(), 1.1).tolist() == [0, 2] and tv.canonical_rows(D(), 0).tolist() == [0, 1, 2, 3]

@@ -4,6 +4,10 @@ Data: `views_*.npz` shards of tools/make_world_data.py (`--views V --appearance`
 pipeline's segment stage cuts them, depth in canonical units, K in the cut image's pixels, w2c canonical
 world) under `DATA/train` (training) and `DATA/val` (validation); shards are read as they appear. The
 images must have the preset's size (`make_world_data.py --recon-size 140` for the 140 px presets).
+Shapes that break the canonical frame's premise (Y-up, front along ±X/±Z; the world turns some solids
+and assemblies by arbitrary rotations) are left out of training and validation: `yaw_alignment_ratio` of
+the points the renders see > `--max-yaw-ratio` (1.1: 17.8 % of the 1,500 world train shapes). Their images
+cannot show the frame, so their point maps have no answer to learn.
 Each step draws `--batch` shapes at the data cursor and, per batch, a view count in `--views` (1-6),
 the views of each shape drawn without replacement.
 
@@ -116,9 +120,11 @@ class WorldViews(T.ShardSet):
 
     def arrays(self, d) -> dict[str, np.ndarray]:
         T.require_item_cameras(d)
-        return {"rgb": np.ascontiguousarray(d["rgba"][..., :3]), "depth": d["depth"],
-                "K": d["K"].astype(np.float32), "w2c": d["w2c"].astype(np.float32), "item": d["item"],
-                "family": d["family"]}
+        K, w2c = d["K"].astype(np.float32), d["w2c"].astype(np.float32)
+        ratio = np.array([yaw_alignment_ratio(visible_points(d["depth"][i], K[i], w2c[i]))
+                          for i in range(len(d["item"]))], np.float32)
+        return {"rgb": np.ascontiguousarray(d["rgba"][..., :3]), "depth": d["depth"], "K": K, "w2c": w2c,
+                "item": d["item"], "family": d["family"], "yaw_ratio": ratio}
 
     @property
     def image_size(self) -> int:
@@ -127,6 +133,43 @@ class WorldViews(T.ShardSet):
     @property
     def views(self) -> int:
         return int(self.cat["rgb"].shape[1])
+
+
+def visible_points(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray, stride: int = 3) -> np.ndarray:
+    """One shape's views (depth [V, H, W], K [V, 3, 3], w2c [V, 4, 4]) -> the world points of every
+    `stride`-th foreground pixel of every view [N, 3]: the surface the renders see."""
+    out = []
+    for D, k, e in zip(depth, K, w2c):
+        D = D[::stride, ::stride].astype(np.float64)
+        vv, uu = np.nonzero(D > 0)
+        if not len(vv):
+            continue
+        z = D[vv, uu]
+        pix = np.stack([(uu * stride + 0.5) * z, (vv * stride + 0.5) * z, z], -1)
+        cam = pix @ np.linalg.inv(k.astype(np.float64)).T
+        out.append((cam - e[:3, 3]) @ e[:3, :3].astype(np.float64))
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def yaw_alignment_ratio(points: np.ndarray, steps: int = 30) -> float:
+    """Volume of the axis-aligned box of `points [N, 3]` as posed / the least such volume over turns about Y
+    in [0°, 90°) (`steps` of them): 1 for a shape whose axes are the frame's or one symmetric about Y, above
+    1 for a shape turned about Y by an angle that is not a quarter turn, or tilted. Such a shape breaks the
+    canonical frame's premise (method.md §4: Y-up, front along ±X or ±Z): its images cannot show the frame,
+    so its point-map targets have no answer."""
+    if len(points) < 4:
+        return 1.0
+    c = points - points.mean(0)
+    vol = lambda q: float(np.prod(q.max(0) - q.min(0)))  # noqa: E731
+    best = min(vol(c @ np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]]).T)
+               for a in np.arange(steps) * (math.pi / 2 / steps))
+    return vol(c) / max(best, 1e-12)
+
+
+def canonical_rows(d: WorldViews, max_ratio: float) -> np.ndarray:
+    """Rows of `d` whose shapes keep the canonical frame's premise (`yaw_ratio` <= max_ratio; 0 keeps all)."""
+    r = d.cat["yaw_ratio"] if len(d) else np.zeros(0)
+    return np.arange(len(r)) if max_ratio <= 0 else np.flatnonzero(r <= max_ratio)
 
 
 def canonical_views(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, w2c: np.ndarray) -> dict[str, torch.Tensor]:
@@ -302,12 +345,13 @@ def geometry_metrics(out: dict, b: dict) -> dict[str, float]:
 
 
 @torch.no_grad()
-def validate(model: VGGT, val: WorldViews, n: int, bf16: bool) -> dict[str, float]:
-    """The val metrics (module doc) on the first `n` val shapes, views VAL_VIEWS, one shape at a time."""
+def validate(model: VGGT, val: WorldViews, n: int, bf16: bool, max_ratio: float = 0.0) -> dict[str, float]:
+    """The val metrics (module doc) on the first `n` val shapes (of those `canonical_rows` keeps), views
+    VAL_VIEWS, one shape at a time."""
     model.eval()
     rows: list[dict[str, float]] = []
     views = tuple(v for v in VAL_VIEWS if v < val.views)
-    for i in range(min(n, len(val))):
+    for i in canonical_rows(val, max_ratio)[:n]:
         b = make_batch(val.cat, np.array([i]), len(views), None, view_ids=views)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             out = model(b["images"])
@@ -373,6 +417,8 @@ def main() -> None:
     ap.add_argument("--run", type=Path, default=None, help="checkpoint folder (default checkpoints/vggt_v2-<size>)")
     ap.add_argument("--export", type=Path, default=None, help="best.pt and train.log folder (default runs/<run name>)")
     ap.add_argument("--init-from", type=Path, default=None, help="VGGT folder or .pt: tensors with matching shapes")
+    ap.add_argument("--max-yaw-ratio", type=float, default=1.1,
+                    help="train and validate only on shapes whose yaw_alignment_ratio is at most this (0: all)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-every", type=int, default=25)
     a = ap.parse_args()
@@ -410,7 +456,10 @@ def main() -> None:
         if len(d) and d.image_size != img:
             raise SystemExit(f"{d.dir}: images are {d.image_size} px, preset {a.size} needs {img} px "
                              f"(make_world_data.py --recon-size {img} into another --out)")
-    cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(data), seed=a.seed)
+    keep = canonical_rows(data, a.max_yaw_ratio)
+    C.log(log, f"canonical frame premise (yaw ratio <= {a.max_yaw_ratio}): {len(keep)}/{len(data)} train, "
+               f"{len(canonical_rows(val, a.max_yaw_ratio))}/{len(val)} val shapes kept")
+    cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(keep), seed=a.seed)
     n_params = sum(p.numel() for p in model.parameters())
     C.log(log, f"size {a.size}: {n_params / 1e6:.2f} M parameters, {len(data)} train / {len(val)} val shapes, "
                f"{data.views} views each, bf16 {a.bf16}")
@@ -423,12 +472,13 @@ def main() -> None:
                    f"CA-VGGT v2-{a.size}: 1/2 (point-head + depth x camera) error, canonical units")
 
     while st.step < st.total and not stop.stop and not timer.over():
-        if st.step % 200 == 0 and data.refresh() != cursor.n:  # new shards join from the next epoch
-            cursor.n = len(data)
+        if st.step % 200 == 0 and data.refresh() and len(canonical_rows(data, a.max_yaw_ratio)) != cursor.n:
+            keep = canonical_rows(data, a.max_yaw_ratio)  # new shards join from the next epoch
+            cursor.n = len(keep)
         for g in opt.param_groups:
             g["lr"] = T.lr_at_step(st.step, st.total, a.lr, warmup=a.warmup)
         nv = int(np_rng.integers(vmin, vmax + 1))
-        b = make_batch(data.cat, cursor.take(a.batch), nv, np_rng)
+        b = make_batch(data.cat, keep[cursor.take(a.batch)], nv, np_rng)
         L, out = forward_losses(model, b, a.bf16)
         T.optimizer_step(opt, L["total"], model.parameters())
         st.step += 1
@@ -445,7 +495,7 @@ def main() -> None:
         if st.step % a.val_every == 0 or st.step == st.total:
             entry = {"step": st.step, "wall_s": round(timer.elapsed(), 1), "train": ema}
             if len(val):
-                v = validate(model, val, a.val_shapes, a.bf16)
+                v = validate(model, val, a.val_shapes, a.bf16, a.max_yaw_ratio)
                 entry.update({k if k == "val" else f"val_{k}": x for k, x in v.items()})
                 if v["val"] < st.best_val:
                     st.best_val, st.best_step = v["val"], st.step
