@@ -147,6 +147,8 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     rep = json.loads(report.read_text())
     assert rep["shapes"] == 2 and len(rep["ceiling"]) == 2
     assert [r["item"] for r in rep["exports"][str(export / "best.pt")]["rows"]] == [0, 1]
+    fm = rep["exports"][str(export / "best.pt")]["flow_mse"]
+    assert fm["conditional"] > 0 and fm["unconditional"] > 0 and fm["conditional"] != fm["unconditional"]
 
     ship = load_tool("ship_tiny")
     out = ship.ship_shape_v2(vae, export / "best.pt", tmp_path / "shipped")

@@ -8,6 +8,9 @@ hierarchically at `--resolution` (sign-change test), and the mesh is scored agai
 samples (turned into the same frame): CD-L1 and F@0.1 on 20k points each. Beside it, the VAE ceiling: the
 same decoding of the shape's encoded latent (the DiT's training target). Each export is scored on the
 same shapes, views and noise, so runs and steps compare like for like.
+Also per export, on the same shapes: the trainer's validation flow MSE with the condition and with the
+context zeroed (CFG's unconditional branch). Their difference is what the images and rays buy the DiT; a
+DiT that ignores its condition samples the world's prior whatever it is shown.
 
 Usage: python tools/eval_dit_v2.py runs/dit_v2-s/best.pt [other.pt ...] --vae checkpoints/vae_v2-s/best.pt
                                    [--shapes 12] [--steps 25] [--json runs/bench/dit_v2_samples.json]
@@ -75,6 +78,7 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--no-samples", action="store_true", help="only the conditional / unconditional flow MSE")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     vx = torch.load(a.vae, weights_only=False)
@@ -96,7 +100,7 @@ def main() -> None:
     report: dict = {"vae": str(a.vae), "shapes": len(cases), "steps": a.steps, "order": a.order,
                     "resolution": a.resolution, "views": list(VIEWS), "ceiling": [], "exports": {}}
     t0 = time.perf_counter()
-    for item, _, _, j, gt in cases:
+    for item, _, _, j, gt in [] if a.no_samples else cases:
         report["ceiling"].append({"item": item, **score(vae, lat[item][j].float(), scale, gt, a.resolution)})
     for path in a.exports:
         dx = torch.load(path, weights_only=False)
@@ -106,28 +110,37 @@ def main() -> None:
         dit.load_state_dict(dx["dit"])
         cond = MultiViewConditioner(dx["dino_config"], multiview=True).eval()
         cond.load_state_dict(dx["conditioner"])
+        mse_c, mse_u = D.validate(dit, cond, views.cat, lat, len(rows), False, uncond=True)
         rows_out = []
-        for n, (item, imgs, rays, j, gt) in enumerate(cases):
+        for n, (item, imgs, rays, j, gt) in enumerate([] if a.no_samples else cases):
             with torch.no_grad():
                 v = make_velocity(dit, cond(imgs, rays), guidance=1.0)
                 noise = torch.randn(lat[item][j].shape, generator=torch.Generator().manual_seed(1000 + n))
                 z = sample(v, noise[None], uniform_grid(a.steps), order=a.order)[0]
             rows_out.append({"item": item, **score(vae, z, scale, gt, a.resolution)})
         report["exports"][str(path)] = {"step": dx["meta"].get("step"), "val": dx["meta"].get("val"),
-                                        "weights": dx["meta"].get("weights", "raw"), "rows": rows_out}
+                                        "weights": dx["meta"].get("weights", "raw"), "rows": rows_out,
+                                        "flow_mse": {"conditional": mse_c, "unconditional": mse_u}}
     report["seconds"] = round(time.perf_counter() - t0, 1)
 
     def summary(rs: list[dict]) -> str:
+        if not rs:
+            return "(no samples)"
         cd = np.array([x["cd"] for x in rs])
         return f"CD-L1 mean {np.nanmean(cd):.4f} median {np.nanmedian(cd):.4f}  F@0.1 {np.mean([x['f'] for x in rs]):.3f}"
 
     print(f"{len(cases)} val shapes, views {list(VIEWS)}, {a.steps} steps order {a.order}, octree {a.resolution}")
     print(f"  VAE ceiling (encoded GT latent): {summary(report['ceiling'])}")
     for path, e in report["exports"].items():
-        print(f"  {path} (step {e['step']}, {e['weights']}, val {e['val']:.4f}): {summary(e['rows'])}")
-    print("  CD-L1 per shape (item: ceiling / " + " / ".join(Path(p).name for p in report["exports"]) + "):")
-    for n, (item, *_rest) in enumerate(cases):
-        cells = [f"{report['ceiling'][n]['cd']:.3f}"] + [f"{e['rows'][n]['cd']:.3f}" for e in report["exports"].values()]
+        fm = e["flow_mse"]
+        print(f"  {path} (step {e['step']}, {e['weights']}, val {e['val']:.4f}): {summary(e['rows'])}; flow MSE "
+              f"conditional {fm['conditional']:.4f}, unconditional {fm['unconditional']:.4f} "
+              f"(gain {fm['unconditional'] - fm['conditional']:.4f})")
+    if not a.no_samples:
+        print("  CD-L1 per shape (item: ceiling / " + " / ".join(Path(p).name for p in report["exports"]) + "):")
+    for n, (item, *_rest) in enumerate([] if a.no_samples else cases):
+        cells = [f"{report['ceiling'][n]['cd']:.3f}"] + [f"{e['rows'][n]['cd']:.3f}" if e["rows"] else "-"
+                                                       for e in report["exports"].values()]
         print(f"    {item:6d}: " + " / ".join(cells))
     print(f"{report['seconds']:.0f} s")
     if a.json:
