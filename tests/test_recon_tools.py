@@ -166,6 +166,7 @@ def test_trainer_runs_resumes_and_exports(tmp_path):
     assert (run / "ckpt.pt").stat().st_size < 50e6
     hist = json.loads((run / "curve.json").read_text())
     assert [h["step"] for h in hist] == [2, 3] and all(h["val"] > 0 for h in hist)
+    assert all(h["val_origin_err"] == pytest.approx(0.8, abs=0.01) for h in hist)  # the sphere of radius 0.8
     assert (run / "curve.png").is_file()
     best = torch.load(tmp_path / "export" / "best.pt", weights_only=False)
     from rpg_cli.models.vggt.vggt import VGGT

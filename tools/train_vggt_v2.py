@@ -28,7 +28,8 @@ data cursor, RNG states; < 50 MB for every preset) + curve.json/png; `--minutes`
 SIGTERM/SIGINT saves and exits. Every `--val-every` steps: validation on the first `--val-shapes` val
 shapes, 4 fixed views each (0, 3, 6, 9): `val` = ½ (point-head error + depth × predicted-camera error),
 mean Euclidean distance to the GT points over foreground pixels, canonical units, no alignment (the
-frame the VAE encodes in); also depth L1, median absolute / relative rotation error (°) and the mean
+frame the VAE encodes in; `origin_err`, the mean distance of those GT points from the origin, is what a
+point map of zeros would score); also depth L1, median absolute / relative rotation error (°) and the mean
 Spearman ρ between confidence and −error. The best weights by `val` go to runs/vggt_v2-<size>/best.pt
 ({config with its rpg block, state_dict, meta}); `python tools/ship_tiny.py vggt runs/vggt_v2-<size>/best.pt`
 ships them in the official layout.
@@ -363,6 +364,7 @@ def validate(model: VGGT, val: WorldViews, n: int, bf16: bool, max_ratio: float 
         d_err = (depth_route_points(out, b)[0] - b["points"][0]).norm(dim=-1)[valid]
         m["conf_rho_point"] = spearman(out["world_points_conf"][0].float()[valid], -p_err)
         m["conf_rho_depth"] = spearman(out["depth_conf"][0].float()[valid], -d_err)
+        m["origin_err"] = float(b["points"][0][valid].norm(dim=-1).mean())  # a point map of zeros scores this
         rows.append(m)
     model.train()
     res = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
