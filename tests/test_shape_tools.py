@@ -143,12 +143,14 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     report = tmp_path / "samples.json"
     subprocess.run([sys.executable, str(TOOLS / "eval_dit_v2.py"), str(export / "best.pt"), "--vae", str(vae),
                     "--data", str(data), "--latents", str(tmp_path / "lat"), "--shapes", "2", "--steps", "2",
-                    "--resolution", "16", "--json", str(report)], check=True, capture_output=True, env=env)
+                    "--resolution", "16", "--unconditional", "--json", str(report)], check=True, capture_output=True,
+                   env=env)
     rep = json.loads(report.read_text())
     assert rep["shapes"] == 2 and len(rep["ceiling"]) == 2
     assert [r["item"] for r in rep["exports"][str(export / "best.pt")]["rows"]] == [0, 1]
     fm = rep["exports"][str(export / "best.pt")]["flow_mse"]
     assert fm["conditional"] > 0 and fm["unconditional"] > 0 and fm["conditional"] != fm["unconditional"]
+    assert [r["item"] for r in rep["exports"][str(export / "best.pt")]["rows_unconditional"]] == [0, 1]
 
     ship = load_tool("ship_tiny")
     out = ship.ship_shape_v2(vae, export / "best.pt", tmp_path / "shipped")

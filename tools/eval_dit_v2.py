@@ -79,6 +79,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--no-samples", action="store_true", help="only the conditional / unconditional flow MSE")
+    ap.add_argument("--unconditional", action="store_true",
+                    help="also sample each shape from the same noise with the context zeroed: a DiT that uses its "
+                         "condition scores better with it")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     vx = torch.load(a.vae, weights_only=False)
@@ -111,16 +114,19 @@ def main() -> None:
         cond = MultiViewConditioner(dx["dino_config"], multiview=True).eval()
         cond.load_state_dict(dx["conditioner"])
         mse_c, mse_u = D.validate(dit, cond, views.cat, lat, len(rows), False, uncond=True)
-        rows_out = []
+        rows_out, rows_uncond = [], []
         for n, (item, imgs, rays, j, gt) in enumerate([] if a.no_samples else cases):
-            with torch.no_grad():
-                v = make_velocity(dit, cond(imgs, rays), guidance=1.0)
-                noise = torch.randn(lat[item][j].shape, generator=torch.Generator().manual_seed(1000 + n))
-                z = sample(v, noise[None], uniform_grid(a.steps), order=a.order)[0]
-            rows_out.append({"item": item, **score(vae, z, scale, gt, a.resolution)})
+            ctx = cond(imgs, rays).detach()
+            for out, c in [(rows_out, ctx)] + ([(rows_uncond, torch.zeros_like(ctx))] if a.unconditional else []):
+                with torch.no_grad():
+                    v = make_velocity(dit, c, guidance=1.0)
+                    noise = torch.randn(lat[item][j].shape, generator=torch.Generator().manual_seed(1000 + n))
+                    z = sample(v, noise[None], uniform_grid(a.steps), order=a.order)[0]
+                out.append({"item": item, **score(vae, z, scale, gt, a.resolution)})
         report["exports"][str(path)] = {"step": dx["meta"].get("step"), "val": dx["meta"].get("val"),
                                         "weights": dx["meta"].get("weights", "raw"), "rows": rows_out,
-                                        "flow_mse": {"conditional": mse_c, "unconditional": mse_u}}
+                                        "flow_mse": {"conditional": mse_c, "unconditional": mse_u},
+                                        **({"rows_unconditional": rows_uncond} if a.unconditional else {})}
     report["seconds"] = round(time.perf_counter() - t0, 1)
 
     def summary(rs: list[dict]) -> str:
@@ -136,6 +142,8 @@ def main() -> None:
         print(f"  {path} (step {e['step']}, {e['weights']}, val {e['val']:.4f}): {summary(e['rows'])}; flow MSE "
               f"conditional {fm['conditional']:.4f}, unconditional {fm['unconditional']:.4f} "
               f"(gain {fm['unconditional'] - fm['conditional']:.4f})")
+        if e.get("rows_unconditional"):
+            print(f"    the same noise, context zeroed: {summary(e['rows_unconditional'])}")
     if not a.no_samples:
         print("  CD-L1 per shape (item: ceiling / " + " / ".join(Path(p).name for p in report["exports"]) + "):")
     for n, (item, *_rest) in enumerate([] if a.no_samples else cases):
