@@ -19,7 +19,6 @@ Usage: python tools/eval_dit_v2.py runs/dit_v2-s/best.pt [other.pt ...] --vae ch
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -152,8 +151,7 @@ def main() -> None:
         print(f"    {item:6d}: " + " / ".join(cells))
     print(f"{report['seconds']:.0f} s")
     if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(report, indent=1))
+        C.write_json(a.json, report)
 
 
 if __name__ == "__main__":

@@ -71,6 +71,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import tiny_common as C  # noqa: E402
 import train_common as T  # noqa: E402
 from rpg_cli.geometry.cameras import camera_centers, canonical_yaw_k, rot_y_quarter, transform_cameras  # noqa: E402
+from rpg_cli.geometry.unproject import depth_to_world_points  # noqa: E402
 from rpg_cli.models.vggt.pose_enc import extri_intri_to_pose_encoding, quat_to_mat  # noqa: E402
 from rpg_cli.models.vggt.vggt import VGGT  # noqa: E402
 
@@ -139,17 +140,10 @@ class WorldViews(T.ShardSet):
 def visible_points(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray, stride: int = 3) -> np.ndarray:
     """One shape's views (depth [V, H, W], K [V, 3, 3], w2c [V, 4, 4]) -> the world points of every
     `stride`-th foreground pixel of every view [N, 3]: the surface the renders see."""
-    out = []
-    for D, k, e in zip(depth, K, w2c):
-        D = D[::stride, ::stride].astype(np.float64)
-        vv, uu = np.nonzero(D > 0)
-        if not len(vv):
-            continue
-        z = D[vv, uu]
-        pix = np.stack([(uu * stride + 0.5) * z, (vv * stride + 0.5) * z, z], -1)
-        cam = pix @ np.linalg.inv(k.astype(np.float64)).T
-        out.append((cam - e[:3, 3]) @ e[:3, :3].astype(np.float64))
-    return np.concatenate(out) if out else np.zeros((0, 3))
+    d = torch.from_numpy(depth.astype(np.float32))
+    world = depth_to_world_points(d, torch.from_numpy(w2c), torch.from_numpy(K))
+    keep = d > 0
+    return world[:, ::stride, ::stride][keep[:, ::stride, ::stride]].double().numpy()
 
 
 def yaw_alignment_ratio(points: np.ndarray, steps: int = 30) -> float:
