@@ -143,7 +143,7 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     report = tmp_path / "samples.json"
     subprocess.run([sys.executable, str(TOOLS / "eval_dit_v2.py"), str(export / "best.pt"), "--vae", str(vae),
                     "--data", str(data), "--latents", str(tmp_path / "lat"), "--shapes", "2", "--steps", "2",
-                    "--resolution", "16", "--unconditional", "--json", str(report)], check=True, capture_output=True,
+                    "--resolution", "16", "--unconditional", "--pad", "--seen-tol", "1.0", "--json", str(report)], check=True, capture_output=True,
                    env=env)
     rep = json.loads(report.read_text())
     assert rep["shapes"] == 2 and len(rep["ceiling"]) == 2
@@ -151,6 +151,11 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     fm = rep["exports"][str(export / "best.pt")]["flow_mse"]
     assert fm["conditional"] > 0 and fm["unconditional"] > 0 and fm["conditional"] != fm["unconditional"]
     assert [r["item"] for r in rep["exports"][str(export / "best.pt")]["rows_unconditional"]] == [0, 1]
+    # --pad: the visible half's T/2 = 8 tokens inverted, padded to 16 and sampled, for every shape
+    ex = rep["exports"][str(export / "best.pt")]
+    assert rep["pad_skipped"] == [] and [r["item"] for r in rep["ceiling_half"]] == [0, 1]
+    assert [r["item"] for r in ex["rows_pad"]] == [0, 1] and all(r["roundtrip_rmse"] >= 0 for r in ex["rows_half_roundtrip"])
+    assert all(0 < r["seen_points"] < 1024 for r in rep["ceiling_half"])  # the front of the sphere only
 
     ship = load_tool("ship_tiny")
     out = ship.ship_shape_v2(vae, export / "best.pt", tmp_path / "shipped")
@@ -175,6 +180,23 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
         assert "trained on VAE" in str(e)
     else:
         raise AssertionError("a DiT shipped with a VAE it was not trained on")
+
+
+def test_seen_mask_keeps_what_the_rendered_depth_shows():
+    ev = load_tool("eval_dit_v2")
+    w2c = _look_at(np.array([0.0, 0.0, 3.0]))  # on +Z looking at the origin; camera z = 3 - world z
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]], np.float32)
+    depth = np.full((1, 64, 64), 2.0, np.float32)
+    depth[0, :, :8] = 0.0  # background at the left border
+    pts = np.array([[0.0, 0.0, 1.0],     # depth 2.0: the visible surface
+                    [0.0, 0.0, -1.0],    # depth 4.0: behind it, occluded
+                    [5.0, 0.0, 1.0],     # projects outside the image
+                    [0.0, 0.0, 4.0],     # behind the camera
+                    [-1.2, 0.0, 1.0]])   # at depth 2.0 but over a background pixel (u = 32 - 30)
+    assert ev.seen_mask(pts, depth, K[None], w2c[None]).tolist() == [True, False, False, False, False]
+    both = ev.seen_mask(pts, np.concatenate([depth, np.full((1, 64, 64), 4.0, np.float32)]), np.stack([K, K]),
+                        np.stack([w2c, w2c]))
+    assert both.tolist() == [True, True, False, False, False]  # a second view sees what the first hid
 
 
 def _write_geo(root: Path, split: str, items: range, n_surf: int = 8192, n_vol: int = 4096) -> None:

@@ -11,6 +11,13 @@ same shapes, views and noise, so runs and steps compare like for like.
 Also per export, on the same shapes: the trainer's validation flow MSE with the condition and with the
 context zeroed (CFG's unconditional branch). Their difference is what the images and rays buy the DiT; a
 DiT that ignores its condition samples the world's prior whatever it is shown.
+`--pad`: also the pipeline's `pad` initialisation (method.md §3) from the GT visible surface, like `rpg bench
+--gt-points --init pad`: the shape's surface samples seen by the four views (z-buffer test against the rendered
+depth), resampled to pc_size (seed 0), T/2 FPS queries from index 0, the posterior mean × scale_factor,
+inverted alone over the same grid (guidance 1), padded with T/2 seeded random tokens, sampled, decoded. Beside
+it, the same T/2 tokens regenerated alone from their inversion (no padding; what the inversion round trip
+keeps) and the T/2 latent decoded directly (the VAE ceiling of the visible half). The pad score is what the
+DiT's completion costs: the visible half is known exactly.
 
 Usage: python tools/eval_dit_v2.py runs/dit_v2-s/best.pt [other.pt ...] --vae checkpoints/vae_v2-s/best.pt
                                    [--shapes 12] [--steps 25] [--json runs/bench/dit_v2_samples.json]
@@ -29,7 +36,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import tiny_common as C  # noqa: E402
 import train_dit_v2 as D  # noqa: E402
-from rpg_cli.flow.solvers import sample, uniform_grid  # noqa: E402
+from rpg_cli.flow.noise_init import draw_noise, modulate  # noqa: E402
+from rpg_cli.flow.solvers import invert, sample, uniform_grid  # noqa: E402
+from rpg_cli.geometry.fps import farthest_point_sample  # noqa: E402
 from rpg_cli.geometry.cameras import rot_y_quarter  # noqa: E402
 from rpg_cli.mesh.marching import extract_mesh  # noqa: E402
 from rpg_cli.mesh.volume import decode_hierarchical  # noqa: E402
@@ -39,9 +48,20 @@ from rpg_cli.models.hunyuan.conditioner import MultiViewConditioner  # noqa: E40
 from rpg_cli.models.hunyuan.dit import ShapeDiT  # noqa: E402
 from rpg_cli.models.hunyuan.velocity import make_velocity  # noqa: E402
 from rpg_cli.models.hunyuan.vae import ShapeVAE  # noqa: E402
+from rpg_cli.stages.select import FPS_START, RESAMPLE_SEED, resample_surface  # noqa: E402
 
 VIEWS = (0, 2, 4, 6)
 POINTS = 20_000
+
+
+def raw_views(split_dir: Path) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """item -> (depth [V, H, W], K [V, 3, 3], w2c [V, 4, 4]) of the split's views shards (canonical world)."""
+    out = {}
+    for f in sorted(split_dir.glob("views_*.npz")):
+        with np.load(f) as d:
+            for i, item in enumerate(d["item"]):
+                out[int(item)] = (d["depth"][i], d["K"][i], d["w2c"][i])
+    return out
 
 
 def condition(views: dict, row: int) -> tuple[torch.Tensor, torch.Tensor, int]:
@@ -49,6 +69,40 @@ def condition(views: dict, row: int) -> tuple[torch.Tensor, torch.Tensor, int]:
     vs = np.asarray([v for v in VIEWS if v < views["imgs"].shape[1]])
     imgs, rays, j = D.view_condition(views, row, vs)
     return imgs[None], rays[None], j
+
+
+def seen_mask(xyz: np.ndarray, depth: np.ndarray, K: np.ndarray, w2c: np.ndarray, tol: float = 0.03) -> np.ndarray:
+    """Points `[N, 3]` (world) seen by any of the views (depth `[V, H, W]` with 0 = background, K `[V, 3, 3]` of
+    those pixels, OpenCV camera-from-world `[V, 4, 4]`): the rendered depth at the point's pixel lies within
+    `tol` of the point's own depth -> `[N]` bool."""
+    seen = np.zeros(len(xyz), bool)
+    H, W = depth.shape[1:]
+    for d, k, m in zip(depth.astype(np.float32), K, w2c):
+        cam = xyz @ m[:3, :3].T + m[:3, 3]
+        z = cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = (cam[:, 0] * k[0, 0]) / z + k[0, 2], (cam[:, 1] * k[1, 1]) / z + k[1, 2]
+        ok = (z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        px, py = np.clip(u[ok].astype(np.int64), 0, W - 1), np.clip(v[ok].astype(np.int64), 0, H - 1)
+        hit = d[py, px]
+        s = np.zeros(len(xyz), bool)
+        s[ok] = (hit > 0) & (np.abs(hit - z[ok]) < tol)
+        seen |= s
+    return seen
+
+
+def half_latent(vae: ShapeVAE, surf: np.ndarray, scale: float) -> torch.Tensor:
+    """Visible surface `[N, 6]` (xyz + normal, DiT frame) -> the T/2 query-token latent × scale `[T/2, C]`,
+    as the select and encode stages make it."""
+    pc_size, feats, T = vae.config.pc_size, vae.config.point_feats, vae.config.num_latents
+    rows = resample_surface(surf[:, :3].astype(np.float32), surf[:, 3:6].astype(np.float32), pc_size, RESAMPLE_SEED)
+    if feats - 3 > 0:
+        rows = np.concatenate([rows, np.zeros((len(rows), feats - 3), np.float32)], 1)
+    S = torch.from_numpy(rows)
+    idx = farthest_point_sample(S[:, :3], T // 2, start=FPS_START)
+    with torch.no_grad():
+        z = vae.encode(S[None], queries=S[idx][None], sample_posterior=False)[0]
+    return z.float() * scale
 
 
 def score(vae: ShapeVAE, z_scaled: torch.Tensor, scale: float, gt: np.ndarray, resolution: int) -> dict:
@@ -81,6 +135,10 @@ def main() -> None:
     ap.add_argument("--unconditional", action="store_true",
                     help="also sample each shape from the same noise with the context zeroed: a DiT that uses its "
                          "condition scores better with it")
+    ap.add_argument("--pad", action="store_true",
+                    help="also the pad initialisation from the GT visible surface (module doc)")
+    ap.add_argument("--seen-tol", type=float, default=0.03,
+                    help="--pad: a surface sample is seen when the rendered depth at its pixel is within this")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     vx = torch.load(a.vae, weights_only=False)
@@ -92,18 +150,31 @@ def main() -> None:
     lat = D.latent_table(vae, a.vae, scale, geo, a.latents / "val", False, Path("/dev/null"), set(items))
     surf = {int(i): s for i, s in zip(geo.cat["item"], geo.cat["surf"])}
     rows = [r for r in range(len(views.cat["item"])) if int(views.cat["item"][r]) in lat][: a.shapes]
-    cases = []
+    raw = raw_views(a.data / "val") if a.pad else {}
+    cases, seen = [], {}
     for r in rows:
         item = int(views.cat["item"][r])
         imgs, rays, j = condition(views.cat, r)
         R = rot_y_quarter(j).numpy()
         gt = subsample(surf[item][:, :3].astype(np.float64) @ R.T, POINTS, seed=0)
         cases.append((item, imgs, rays, j, gt))
+        if a.pad:
+            s = surf[item].astype(np.float32)
+            depth, K, w2c = raw[item]
+            vs = [v for v in VIEWS if v < depth.shape[0]]
+            m = seen_mask(s[:, :3], depth[vs], K[vs], w2c[vs], a.seen_tol)
+            if m.sum() >= 16:  # else the shape has no pad row (counted in the report)
+                seen[item] = np.concatenate([s[m, :3] @ R.T, s[m, 3:6] @ R.T], 1)
     report: dict = {"vae": str(a.vae), "shapes": len(cases), "steps": a.steps, "order": a.order,
                     "resolution": a.resolution, "views": list(VIEWS), "ceiling": [], "exports": {}}
     t0 = time.perf_counter()
+    half = {item: half_latent(vae, seen[item], scale) for item in seen}
+    report["ceiling_half"], report["pad_skipped"] = [], [it for it, *_ in cases if a.pad and it not in seen]
     for item, _, _, j, gt in [] if a.no_samples else cases:
         report["ceiling"].append({"item": item, **score(vae, lat[item][j].float(), scale, gt, a.resolution)})
+        if item in half:
+            report["ceiling_half"].append({"item": item, "seen_points": len(seen[item]),
+                                           **score(vae, half[item], scale, gt, a.resolution)})
     for path in a.exports:
         dx = torch.load(path, weights_only=False)
         if dx["meta"].get("vae_tag") not in (None, D.vae_tag(a.vae)):
@@ -113,9 +184,20 @@ def main() -> None:
         cond = MultiViewConditioner(dx["dino_config"], multiview=True).eval()
         cond.load_state_dict(dx["conditioner"])
         mse_c, mse_u = D.validate(dit, cond, views.cat, lat, len(rows), False, uncond=True)
-        rows_out, rows_uncond = [], []
+        rows_out, rows_uncond, rows_pad, rows_half = [], [], [], []
         for n, (item, imgs, rays, j, gt) in enumerate([] if a.no_samples else cases):
             ctx = cond(imgs, rays).detach()
+            if item in half:  # the pipeline's pad: invert the visible half alone, pad with random tokens, sample
+                with torch.no_grad():
+                    v = make_velocity(dit, ctx, guidance=1.0)
+                    grid = uniform_grid(a.steps)
+                    z_inv = invert(v, half[item][None], grid, order=a.order)[0]
+                    R_noise = draw_noise(*lat[item][j].shape, seed=1000 + n)
+                    z_pad = sample(v, modulate(z_inv, None, R_noise, "pad")[None], grid, order=a.order)[0]
+                    z_half = sample(v, z_inv[None], grid, order=a.order)[0]
+                rows_pad.append({"item": item, **score(vae, z_pad, scale, gt, a.resolution)})
+                rows_half.append({"item": item, **score(vae, z_half, scale, gt, a.resolution),
+                                  "roundtrip_rmse": float((z_half - half[item]).square().mean().sqrt())})
             for out, c in [(rows_out, ctx)] + ([(rows_uncond, torch.zeros_like(ctx))] if a.unconditional else []):
                 with torch.no_grad():
                     v = make_velocity(dit, c, guidance=1.0)
@@ -125,7 +207,8 @@ def main() -> None:
         report["exports"][str(path)] = {"step": dx["meta"].get("step"), "val": dx["meta"].get("val"),
                                         "weights": dx["meta"].get("weights", "raw"), "rows": rows_out,
                                         "flow_mse": {"conditional": mse_c, "unconditional": mse_u},
-                                        **({"rows_unconditional": rows_uncond} if a.unconditional else {})}
+                                        **({"rows_unconditional": rows_uncond} if a.unconditional else {}),
+                                        **({"rows_pad": rows_pad, "rows_half_roundtrip": rows_half} if a.pad else {})}
     report["seconds"] = round(time.perf_counter() - t0, 1)
 
     def summary(rs: list[dict]) -> str:
@@ -136,6 +219,8 @@ def main() -> None:
 
     print(f"{len(cases)} val shapes, views {list(VIEWS)}, {a.steps} steps order {a.order}, octree {a.resolution}")
     print(f"  VAE ceiling (encoded GT latent): {summary(report['ceiling'])}")
+    if report["ceiling_half"]:
+        print(f"  VAE ceiling of the visible half (T/2 tokens): {summary(report['ceiling_half'])}")
     for path, e in report["exports"].items():
         fm = e["flow_mse"]
         print(f"  {path} (step {e['step']}, {e['weights']}, val {e['val']:.4f}): {summary(e['rows'])}; flow MSE "
@@ -143,6 +228,11 @@ def main() -> None:
               f"(gain {fm['unconditional'] - fm['conditional']:.4f})")
         if e.get("rows_unconditional"):
             print(f"    the same noise, context zeroed: {summary(e['rows_unconditional'])}")
+        if e.get("rows_pad"):
+            rt = np.mean([x["roundtrip_rmse"] for x in e["rows_half_roundtrip"]])
+            print(f"    pad (visible half inverted + T/2 random): {summary(e['rows_pad'])}")
+            print(f"    visible half alone, inverted and regenerated: {summary(e['rows_half_roundtrip'])} "
+                  f"(round-trip latent RMSE {rt:.4f})")
     if not a.no_samples:
         print("  CD-L1 per shape (item: ceiling / " + " / ".join(Path(p).name for p in report["exports"]) + "):")
     for n, (item, *_rest) in enumerate([] if a.no_samples else cases):
