@@ -238,3 +238,102 @@ def test_vae_trainer_runs_resumes_extends_and_exports(tmp_path):
     log = (export / "train.log").read_text()
     assert "resumed at step 2" in log and "extended from 2 to 3" in log
     assert torch.load(run / "ckpt.pt", weights_only=False)["run"]["step"] == 3
+
+
+def _cond_pretrain_data(root: Path) -> None:
+    """Views of the DiT trainer's fixture, with geo shards that carry exact sphere SDF samples."""
+    for split, items in (("train", range(0, 3)), ("val", range(0, 2))):
+        _write_data(root, split, items)
+        _write_geo(root, split, items, n_surf=1024, n_vol=512)  # replaces the views fixture's surface-only geo
+
+
+def test_conditioner_pretraining_learns_through_the_frozen_decoder(tmp_path):
+    pc = load_tool("pretrain_conditioner_v2")
+    from rpg_cli.models.hunyuan.conditioner import MultiViewConditioner
+    from rpg_cli.models.hunyuan.vae import ShapeVAE
+
+    data = tmp_path / "data"
+    _cond_pretrain_data(data)
+    torch.manual_seed(0)
+    vae = ShapeVAE(**TINY_VAE).eval().requires_grad_(False)
+    before = {k: v.clone() for k, v in vae.state_dict().items()}
+    cond = MultiViewConditioner(td.DINO_V2, multiview=True)
+    model = pc.ConditionerPretrain(cond, pc.LatentHead(16, 4, cond.context_dim, layers=1))
+    views, geo = td.WorldViews(data, "train").cat, pc.GeoSDF(data, "train").cat
+    geo_row = {int(i): r for r, i in enumerate(geo["item"])}
+    b = pc.make_batch(views, geo, geo_row, np.arange(3), 2, 64, 32, np.random.default_rng(0))
+    assert b[0].shape[:2] == (3, 2) and b[2].shape == (3, 96, 3) and b[3].shape == (3, 96)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    first, _ = pc.field_loss(vae, model, *b, False)
+    for _ in range(30):
+        loss, _ = pc.field_loss(vae, model, *b, False)
+        opt.zero_grad()
+        loss.backward()
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.cond.parameters())
+        opt.step()
+    last, sign = pc.field_loss(vae, model, *b, False)
+    # the best this random decoder can do for these shapes: the latents optimised directly
+    z = torch.zeros(3, 16, 4, requires_grad=True)
+    zopt = torch.optim.Adam([z], lr=3e-2)
+    target = (b[3] * 10).clamp(-1, 1)
+    for _ in range(200):
+        floor = (vae.query_sdf(b[2], vae.decode(z)) - target).abs().mean()
+        zopt.zero_grad()
+        floor.backward()
+        zopt.step()
+    assert last.item() - floor.item() < 0.3 * (first.item() - floor.item()) and 0 <= sign.item() <= 1
+    assert all(torch.equal(before[k], v) for k, v in vae.state_dict().items())  # the decoder stays frozen
+    # the SDF points are turned with the frame of the first view: |x| is unchanged, the coordinates are not
+    xyz0, sdf0 = pc.sdf_points(geo, 0, 0, 8, 4, None)
+    xyz1, sdf1 = pc.sdf_points(geo, 0, 1, 8, 4, None)
+    assert torch.equal(sdf0, sdf1) and torch.allclose(xyz0.norm(dim=1), xyz1.norm(dim=1), atol=1e-5)
+    assert not torch.allclose(xyz0, xyz1)
+
+    # the point head reads the field from the images alone: it fits these three spheres (no decoder floor)
+    torch.manual_seed(0)
+    model = pc.ConditionerPretrain(MultiViewConditioner(td.DINO_V2, multiview=True), pc.PointHead(128, layers=1))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    first, _ = pc.field_loss(vae, model, *b, False)
+    for _ in range(40):
+        loss, _ = pc.field_loss(vae, model, *b, False)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    last, sign = pc.field_loss(vae, model, *b, False)
+    assert last.item() < 0.5 * first.item() and sign.item() > 0.8
+
+
+def test_conditioner_pretraining_runs_resumes_and_initialises_the_dit(tmp_path):
+    data = tmp_path / "data"
+    _cond_pretrain_data(data)
+    vae = tmp_path / "vae.pt"
+    _tiny_vae(vae)
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    run, export = tmp_path / "checkpoints" / "cond_v2", tmp_path / "cond_export"
+    cmd = [sys.executable, str(TOOLS / "pretrain_conditioner_v2.py"), "--vae", str(vae), "--data", str(data),
+           "--total-steps", "3", "--batch", "2", "--val-every", "2", "--val-shapes", "2", "--near", "32",
+           "--vol", "16", "--head-layers", "1", "--threads", "1", "--run", str(run), "--export", str(export)]
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
+    hist = json.loads((run / "curve.json").read_text())
+    assert [h["step"] for h in hist] == [2, 3]
+    assert all(h["val"] > 0 and 0 <= h["val_sign"] <= 1 and h["val_zero_context"] > 0 for h in hist)
+    best = torch.load(export / "best.pt", weights_only=False)
+    assert best["dino_config"] == td.DINO_V2 and best["meta"]["vae_tag"] == td.vae_tag(vae)
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
+    assert "resumed at step 3" in (export / "train.log").read_text()
+
+    # the DiT trainer takes the pretrained conditioner once per run, with fresh moments for it
+    dit_run, dit_export = tmp_path / "checkpoints" / "dit_v2-s", tmp_path / "dit_export"
+    dcmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--size", "s", "--vae", str(vae), "--total-steps", "0",
+            "--batch", "2", "--threads", "1", "--data", str(data), "--run", str(dit_run), "--export", str(dit_export),
+            "--latents", str(tmp_path / "lat"), "--init-conditioner", str(export / "best.pt")]
+    subprocess.run(dcmd, check=True, capture_output=True, env=env)
+    ck = torch.load(dit_run / "ckpt.pt", weights_only=False)
+    assert all(torch.equal(ck["model"][f"cond.{k}"], v) for k, v in best["conditioner"].items())
+    ema = torch.load(dit_run / "ema.pt", weights_only=False)["shadow"]
+    assert all(torch.equal(ema[f"cond.{k}"], v.float()) for k, v in best["conditioner"].items()
+               if v.dtype.is_floating_point)
+    assert ck["run"]["args"]["init_conditioner"] == str(export / "best.pt")
+    subprocess.run(dcmd, check=True, capture_output=True, env=env)
+    log = (dit_export / "train.log").read_text()
+    assert log.count("conditioner initialised from") == 1  # not again on resume

@@ -268,6 +268,9 @@ def main() -> None:
                     help="weight EMA for sampling (run/ema.pt; validated beside the raw weights, the better is exported)")
     ap.add_argument("--max-items", type=int, default=None,
                     help="train on the plan's first items only (the shards starting below this item)")
+    ap.add_argument("--init-conditioner", type=Path, default=None,
+                    help="once per run: replace the conditioner's weights (and reset their optimiser moments and "
+                         "weight EMA) with a tools/pretrain_conditioner_v2.py export")
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
     ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
@@ -321,6 +324,9 @@ def main() -> None:
         C.log(log, f"weight EMA resumed ({ema_w.updates} updates)")
     else:
         C.log(log, f"weight EMA starts at step {st.step} (decay {a.ema_decay})")
+    if a.init_conditioner is not None and st.args.get("init_conditioner") != str(a.init_conditioner):
+        C.log(log, init_conditioner(model, opt, ema_w, a.init_conditioner))
+        st.args["init_conditioner"] = str(a.init_conditioner)
     cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(rows), seed=a.seed)
     cursor.n = len(rows)  # shards written since the last sitting join here (the data set is fixed within one)
     C.log(log, f"size {a.size}: DiT {sum(p.numel() for p in model.dit.parameters()) / 1e6:.2f} M, conditioner "
@@ -368,6 +374,22 @@ def main() -> None:
     save(run, model, opt, st, np_rng, title, ema_w)
     C.log(log, f"stopped at step {st.step} ({'signal' if stop.stop else 'time' if timer.over() else 'done'}), "
                f"best val {st.best_val:.4f} at step {st.best_step}")
+
+
+def init_conditioner(model: Pair, opt: torch.optim.Optimizer, ema_w: T.WeightEMA, path: Path) -> str:
+    """Load a pretrained conditioner into `model.cond`; its parameters' AdamW moments are dropped (they belong
+    to the old weights) and their weight-EMA entries restart at the new weights. -> a log line."""
+    px = torch.load(path, weights_only=False)
+    if px.get("dino_config") != DINO_V2:
+        raise SystemExit(f"{path}: conditioner config {px.get('dino_config')} is not this trainer's {DINO_V2}")
+    model.cond.load_state_dict(px["conditioner"])
+    for p in model.cond.parameters():
+        opt.state.pop(p, None)
+    for k, v in model.state_dict().items():
+        if k.startswith("cond.") and k in ema_w.shadow:
+            ema_w.shadow[k] = v.detach().float().clone()
+    m = px.get("meta", {})
+    return f"conditioner initialised from {path} (pretrained step {m.get('step')}, val {m.get('val')})"
 
 
 def save(run: Path, model: Pair, opt, st: T.RunState, np_rng, title: str, ema_w: T.WeightEMA) -> None:
