@@ -143,7 +143,8 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     report = tmp_path / "samples.json"
     subprocess.run([sys.executable, str(TOOLS / "eval_dit_v2.py"), str(export / "best.pt"), "--vae", str(vae),
                     "--data", str(data), "--latents", str(tmp_path / "lat"), "--shapes", "2", "--steps", "2",
-                    "--resolution", "16", "--unconditional", "--pad", "--seen-tol", "1.0", "--json", str(report)], check=True, capture_output=True,
+                    "--resolution", "16", "--unconditional", "--pad", "--seen-tol", "1.0", "--json", str(report)],
+                   check=True, capture_output=True,
                    env=env)
     rep = json.loads(report.read_text())
     assert rep["shapes"] == 2 and len(rep["ceiling"]) == 2
@@ -154,7 +155,8 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     # --pad: the visible half's T/2 = 8 tokens inverted, padded to 16 and sampled, for every shape
     ex = rep["exports"][str(export / "best.pt")]
     assert rep["pad_skipped"] == [] and [r["item"] for r in rep["ceiling_half"]] == [0, 1]
-    assert [r["item"] for r in ex["rows_pad"]] == [0, 1] and all(r["roundtrip_rmse"] >= 0 for r in ex["rows_half_roundtrip"])
+    assert [r["item"] for r in ex["rows_pad"]] == [0, 1]
+    assert all(r["roundtrip_rmse"] >= 0 for r in ex["rows_half_roundtrip"])
     assert all(0 < r["seen_points"] < 1024 for r in rep["ceiling_half"])  # the front of the sphere only
 
     ship = load_tool("ship_tiny")
@@ -247,6 +249,20 @@ def _cond_pretrain_data(root: Path) -> None:
         _write_geo(root, split, items, n_surf=1024, n_vol=512)  # replaces the views fixture's surface-only geo
 
 
+def _fit_field(pc, vae, model, batch, steps: int, lr: float):
+    """AdamW on one batch -> (first loss, last loss, last sign accuracy); every step must reach the conditioner."""
+    opt = torch.optim.AdamW(model.parameters(), lr=lr)
+    first, _ = pc.field_loss(vae, model, *batch, False)
+    for _ in range(steps):
+        loss, _ = pc.field_loss(vae, model, *batch, False)
+        opt.zero_grad()
+        loss.backward()
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.cond.parameters())
+        opt.step()
+    last, sign = pc.field_loss(vae, model, *batch, False)
+    return first, last, sign
+
+
 def test_conditioner_pretraining_learns_through_the_frozen_decoder(tmp_path):
     pc = load_tool("pretrain_conditioner_v2")
     from rpg_cli.models.hunyuan.conditioner import MultiViewConditioner
@@ -263,15 +279,7 @@ def test_conditioner_pretraining_learns_through_the_frozen_decoder(tmp_path):
     geo_row = {int(i): r for r, i in enumerate(geo["item"])}
     b = pc.make_batch(views, geo, geo_row, np.arange(3), 2, 64, 32, np.random.default_rng(0))
     assert b[0].shape[:2] == (3, 2) and b[2].shape == (3, 96, 3) and b[3].shape == (3, 96)
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    first, _ = pc.field_loss(vae, model, *b, False)
-    for _ in range(30):
-        loss, _ = pc.field_loss(vae, model, *b, False)
-        opt.zero_grad()
-        loss.backward()
-        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.cond.parameters())
-        opt.step()
-    last, sign = pc.field_loss(vae, model, *b, False)
+    first, last, sign = _fit_field(pc, vae, model, b, steps=30, lr=3e-3)
     # the best this random decoder can do for these shapes: the latents optimised directly
     z = torch.zeros(3, 16, 4, requires_grad=True)
     zopt = torch.optim.Adam([z], lr=3e-2)
@@ -292,14 +300,7 @@ def test_conditioner_pretraining_learns_through_the_frozen_decoder(tmp_path):
     # the point head reads the field from the images alone: it fits these three spheres (no decoder floor)
     torch.manual_seed(0)
     model = pc.ConditionerPretrain(MultiViewConditioner(td.DINO_V2, multiview=True), pc.PointHead(128, layers=1))
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    first, _ = pc.field_loss(vae, model, *b, False)
-    for _ in range(40):
-        loss, _ = pc.field_loss(vae, model, *b, False)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    last, sign = pc.field_loss(vae, model, *b, False)
+    first, last, sign = _fit_field(pc, vae, model, b, steps=40, lr=1e-3)
     assert last.item() < 0.5 * first.item() and sign.item() > 0.8
 
 

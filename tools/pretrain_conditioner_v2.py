@@ -248,7 +248,7 @@ def main() -> None:
         loss, _ = field_loss(vae, model, *b, a.bf16)
         T.optimizer_step(opt, loss, model.parameters())
         st.step += 1
-        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+        ema = T.running_mean(ema, loss.item())
         if st.step % 25 == 0:
             C.log(log, f"step {st.step} views {nv} loss {loss.item():.4f} ema {ema:.4f} "
                        f"lr {opt.param_groups[0]['lr']:.2e} {timer.elapsed():.0f}s")
@@ -261,7 +261,8 @@ def main() -> None:
                     st.best_val, st.best_step = entry["val"], st.step
                     T.atomic_save({"dino_config": D.DINO_V2, "image_size": D.IMAGE_SIZE,
                                    "conditioner": model.cond.state_dict(),
-                                   "meta": {"step": st.step, "head": a.head, "val": entry["val"], "val_sign": entry["val_sign"],
+                                   "meta": {"step": st.step, "head": a.head, "val": entry["val"],
+                                            "val_sign": entry["val_sign"],
                                             "val_zero_context": entry["val_zero_context"], "vae": str(a.vae),
                                             "vae_tag": D.vae_tag(a.vae), "shapes": len(rows),
                                             "wall_s": timer.elapsed()}}, export_dir / "best.pt")
@@ -269,8 +270,7 @@ def main() -> None:
             C.log(log, f"eval {entry}")
             save()
     save()
-    C.log(log, f"stopped at step {st.step} ({'signal' if stop.stop else 'time' if timer.over() else 'done'}), "
-               f"best val {st.best_val:.4f} at step {st.best_step}")
+    C.log(log, T.stopped_line(st, stop, timer))
 
 
 if __name__ == "__main__":

@@ -325,6 +325,17 @@ def require_item_cameras(npz) -> None:
                          "with tools/make_world_data.py into a new --out")
 
 
+def stopped_line(state: RunState, stop: "StopFlag", timer: "Timer") -> str:
+    """The last log line of a sitting: where it stopped, why (signal, time budget, end of schedule), best val."""
+    why = "signal" if stop.stop else "time" if timer.over() else "done"
+    return f"stopped at step {state.step} ({why}), best val {state.best_val:.4f} at step {state.best_step}"
+
+
+def running_mean(previous: float | None, value: float, keep: float = 0.98) -> float:
+    """The smoothed training loss the trainers log and record as `train`."""
+    return value if previous is None else keep * previous + (1.0 - keep) * value
+
+
 class Timer:
     def __init__(self, budget_s: float, already: float = 0.0) -> None:
         self.t0 = time.time() - already

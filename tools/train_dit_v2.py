@@ -348,7 +348,7 @@ def main() -> None:
         T.optimizer_step(opt, loss, model.parameters())
         ema_w.update(model)
         st.step += 1
-        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+        ema = T.running_mean(ema, loss.item())
         if st.step % 25 == 0:
             C.log(log, f"step {st.step} views {nv} loss {loss.item():.4f} ema {ema:.4f} "
                        f"lr {opt.param_groups[0]['lr']:.2e} {timer.elapsed():.0f}s")
@@ -372,8 +372,7 @@ def main() -> None:
             save(run, model, opt, st, np_rng, title, ema_w)
     st.elapsed, st.cursor = timer.elapsed(), cursor.state()
     save(run, model, opt, st, np_rng, title, ema_w)
-    C.log(log, f"stopped at step {st.step} ({'signal' if stop.stop else 'time' if timer.over() else 'done'}), "
-               f"best val {st.best_val:.4f} at step {st.best_step}")
+    C.log(log, T.stopped_line(st, stop, timer))
 
 
 def init_conditioner(model: Pair, opt: torch.optim.Optimizer, ema_w: T.WeightEMA, path: Path) -> str:

@@ -226,7 +226,7 @@ def main() -> None:
         loss, rec, kl, sign = forward_loss(vae, batch, a.kl_weight, True, a.bf16)
         T.optimizer_step(opt, loss, vae.parameters())
         st.step += 1
-        ema = rec.item() if ema is None else 0.98 * ema + 0.02 * rec.item()
+        ema = T.running_mean(ema, rec.item())
         if st.step % 25 == 0:
             C.log(log, f"step {st.step} {mode} rec {rec.item():.4f} ema {ema:.4f} kl {kl.item():.3f} "
                        f"sign {sign.item():.3f} lr {opt.param_groups[0]['lr']:.2e} {timer.elapsed():.0f}s")
@@ -248,8 +248,7 @@ def main() -> None:
             T.save_run(run, vae, opt, st, np_rng, title)
     st.elapsed, st.cursor = timer.elapsed(), cursor.state()
     T.save_run(run, vae, opt, st, np_rng, title)
-    C.log(log, f"stopped at step {st.step} ({'signal' if stop.stop else 'time' if timer.over() else 'done'}), "
-               f"best val {st.best_val:.4f} at step {st.best_step}")
+    C.log(log, T.stopped_line(st, stop, timer))
 
 
 if __name__ == "__main__":

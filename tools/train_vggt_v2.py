@@ -480,7 +480,7 @@ def main() -> None:
         st.step += 1
         m = geometry_metrics(out, b)
         cur = 0.5 * (m["point_err"] + m["depthcam_err"])
-        ema = cur if ema is None else 0.98 * ema + 0.02 * cur
+        ema = T.running_mean(ema, cur)
         if st.step % a.log_every == 0:
             sps = (time.time() - t_mark) / max(st.step - s_mark, 1)
             t_mark, s_mark = time.time(), st.step
@@ -504,8 +504,7 @@ def main() -> None:
             C.log(log, f"eval {entry}")
             checkpoint()
     checkpoint()
-    C.log(log, f"stopped at step {st.step} ({'signal' if stop.stop else 'time' if timer.over() else 'done'}), "
-               f"best val {st.best_val:.4f} at step {st.best_step}")
+    C.log(log, T.stopped_line(st, stop, timer))
 
 
 if __name__ == "__main__":
