@@ -325,11 +325,14 @@ def test_conditioner_pretraining_runs_resumes_and_initialises_the_dit(tmp_path):
 
     # the DiT trainer takes the pretrained conditioner once per run, with fresh moments for it
     dit_run, dit_export = tmp_path / "checkpoints" / "dit_v2-s", tmp_path / "dit_export"
-    dcmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--size", "s", "--vae", str(vae), "--total-steps", "0",
-            "--batch", "2", "--threads", "1", "--data", str(data), "--run", str(dit_run), "--export", str(dit_export),
-            "--latents", str(tmp_path / "lat"), "--init-conditioner", str(export / "best.pt")]
+    dcmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--size", "s", "--vae", str(vae), "--total-steps", "2",
+            "--warmup", "1", "--val-every", "5", "--batch", "2", "--threads", "1", "--data", str(data), "--run",
+            str(dit_run), "--export", str(dit_export), "--latents", str(tmp_path / "lat"), "--init-conditioner",
+            str(export / "best.pt"), "--freeze-conditioner-steps", "5"]
     subprocess.run(dcmd, check=True, capture_output=True, env=env)
     ck = torch.load(dit_run / "ckpt.pt", weights_only=False)
+    assert ck["run"]["step"] == 2 and ck["run"]["args"]["init_conditioner_step"] == 0
+    # two steps trained, the conditioner held fixed (--freeze-conditioner-steps 5) while the DiT moved
     assert all(torch.equal(ck["model"][f"cond.{k}"], v) for k, v in best["conditioner"].items())
     ema = torch.load(dit_run / "ema.pt", weights_only=False)["shadow"]
     assert all(torch.equal(ema[f"cond.{k}"], v.float()) for k, v in best["conditioner"].items()

@@ -271,6 +271,9 @@ def main() -> None:
     ap.add_argument("--init-conditioner", type=Path, default=None,
                     help="once per run: replace the conditioner's weights (and reset their optimiser moments and "
                          "weight EMA) with a tools/pretrain_conditioner_v2.py export")
+    ap.add_argument("--freeze-conditioner-steps", type=int, default=0,
+                    help="with --init-conditioner: keep the loaded conditioner fixed for this many steps after it "
+                         "was loaded, so the DiT's cross-attention learns to read a fixed target first")
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
     ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
@@ -327,6 +330,8 @@ def main() -> None:
     if a.init_conditioner is not None and st.args.get("init_conditioner") != str(a.init_conditioner):
         C.log(log, init_conditioner(model, opt, ema_w, a.init_conditioner))
         st.args["init_conditioner"] = str(a.init_conditioner)
+        st.args["init_conditioner_step"] = st.step
+    frozen_until = st.args.get("init_conditioner_step", 0) + a.freeze_conditioner_steps if a.freeze_conditioner_steps else 0
     cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(rows), seed=a.seed)
     cursor.n = len(rows)  # shards written since the last sitting join here (the data set is fixed within one)
     C.log(log, f"size {a.size}: DiT {sum(p.numel() for p in model.dit.parameters()) / 1e6:.2f} M, conditioner "
@@ -339,6 +344,7 @@ def main() -> None:
     while st.step < st.total and not stop.stop and not timer.over():
         for g in opt.param_groups:
             g["lr"] = T.lr_at_step(st.step, st.total, a.lr, st.args.get("warmup", 500))
+        model.cond.requires_grad_(st.step >= frozen_until)  # no gradient: AdamW leaves it (and its decay) alone
         nv = int(np_rng.integers(1, MAX_VIEWS + 1))
         imgs, rays, x1 = sample_condition(views.cat, rows[cursor.take(a.batch)], lat, nv, np_rng)
         x0 = torch.randn(x1.shape, generator=gen)
