@@ -85,6 +85,30 @@ def test_camera_loss_compares_rotations_as_matrices():
     assert tv.camera_loss(other, target)[1] > 0.1
 
 
+def test_align_distance_takes_out_only_the_cameras_distance():
+    # GT: a camera 3 units from the origin; the prediction sees the same image from twice as far with twice
+    # the focal length (a dolly zoom), its depths shifted by the extra distance
+    D = 3.0
+    q = torch.nn.functional.normalize(torch.tensor([0.1, 0.2, -0.1, 0.95]), dim=-1)
+    fov = torch.tensor([0.6, 0.5])
+    target = torch.cat([torch.tensor([0.1, -0.2, D]), q, fov])[None, None]
+    pred = torch.cat([2 * target[..., :3], q[None, None], 2 * torch.atan(torch.tan(fov / 2) / 2)[None, None]], -1)
+    depth_gt = D + 0.3 * torch.rand(1, 1, 8, 8, 1)
+    depth_pred = depth_gt + float(target[0, 0, 2])  # each point's camera z moves by the origin's
+    aligned, depth = tv.align_distance(pred, depth_pred, target)
+    assert torch.allclose(aligned, target, atol=1e-5)
+    assert torch.allclose(depth, depth_gt, atol=1e-5)
+    assert all(x.item() < 1e-5 for x in tv.camera_loss(aligned, target))
+    assert tv.camera_loss(pred, target)[0] > 0.5 and tv.camera_loss(pred, target)[2] > 0.1
+    assert tv.distance_loss(pred, target).item() == pytest.approx(math.log(2.0), abs=1e-5)
+    # direction, rotation and relief errors survive the alignment
+    off = pred.clone()
+    off[..., 0] += 1.0
+    assert tv.camera_loss(tv.align_distance(off, None, target)[0], target)[0] > 0.1
+    _, bumpy = tv.align_distance(pred, depth_pred + 0.2 * torch.rand(1, 1, 8, 8, 1), target)
+    assert (bumpy - depth).abs().max() > 0.05
+
+
 def test_aleatoric_term_is_minimal_where_confidence_is_alpha_over_error():
     gt = torch.zeros(1, 1, 40, 40, 3)
     pred = gt.clone()

@@ -79,7 +79,7 @@ def test_loaded_model_owns_its_tensors(random_models, tmp_path, fmt):
         loader.save_pretrained(m, folder, fmt="ckpt", dtype=torch.float16)  # as upstream: model.fp16.ckpt
     ckpt = loader._find_checkpoint(folder / loader.DIT_SUBFOLDER)
     seen_chunks = []
-    model = loader.from_pretrained(folder, dtype="bf16", chunk_bytes=1 << 14)
+    model = loader.from_pretrained(folder, dtype="bf16", chunk_bytes=1 << 18)  # several chunks per file
     assert _mapped(ckpt) == 0
     ptrs = set()
     for part in (model.dit, model.vae, model.conditioner):
@@ -91,8 +91,9 @@ def test_loaded_model_owns_its_tensors(random_models, tmp_path, fmt):
     assert len(ptrs) == sum(len(p.state_dict()) for p in (model.dit, model.vae, model.conditioner))
     # small chunks: the file is opened again for each, and only one chunk's mapping is alive at a time
     index = read_index(ckpt)
-    stream_tensors(ckpt, {k: torch.float32 for k in index}, chunk_bytes=1, on_tensor=lambda n: seen_chunks.append(_mapped(ckpt)))
-    assert len(seen_chunks) == len(index) and max(seen_chunks) <= 1 and _mapped(ckpt) == 0
+    first = list(index)[:24]  # each chunk of a torch file unpickles the whole index again: a few are enough
+    stream_tensors(ckpt, {k: torch.float32 for k in first}, chunk_bytes=1, on_tensor=lambda n: seen_chunks.append(_mapped(ckpt)))
+    assert len(seen_chunks) == len(first) and max(seen_chunks) <= 1 and _mapped(ckpt) == 0
     ref = loader.from_pretrained(shape, dtype="bf16")
     tol = 0 if fmt == "safetensors" else 1e-2  # the fp16 file rounds first
     for a, b in zip(model.dit.state_dict().values(), ref.dit.state_dict().values()):

@@ -20,6 +20,10 @@ conf·‖err‖ − α·log(conf) (α = 0.2; its optimum is conf = α / err, so 
 quantile dropped), + the multi-scale gradient term (4 scales, L1 of the error's finite differences);
 + 5 × the camera loss: L1 of translation (1.0) + rotation compared as MATRICES (1.0: q and −q are one
 rotation) + field of view (0.5), over the camera head's 4 iterations weighted 0.6^(3−i), averaged.
+`--distance aligned` (fresh runs' default): translation, field of view and depth are compared after
+`align_distance` moves each predicted camera to the GT camera's distance (the one quantity a cropped
+render hardly shows), and 0.5 × |log-distance error| learns the distance on its own; `depthcam_aligned_err`
+is the depth route's error so aligned.
 bf16 autocast over the network with fp32 master weights (the heads run in fp32 inside the model);
 `--fp32` to compare. Schedule by step (tools/train_common.py: warm-up + cosine).
 
@@ -78,6 +82,7 @@ from rpg_cli.models.vggt.vggt import VGGT  # noqa: E402
 ALPHA = 0.2
 VALID_RANGE = 0.98
 CAMERA_WEIGHT = 5.0
+DISTANCE_WEIGHT = 0.5
 VAL_VIEWS = (0, 3, 6, 9)
 
 
@@ -258,6 +263,34 @@ def camera_loss(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor,
     return l_t, l_r, l_f
 
 
+def align_distance(pose: torch.Tensor, depth: torch.Tensor | None, target: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Move each predicted camera along the line to the canonical origin to the GT camera's distance.
+
+    After the object crop a view's distance D = ‖t‖ is nearly unobservable: a far camera with a long
+    focal length sees the same image as a near one with a short focal length (the world's renders draw D
+    from 2.4 to 20, the focal with it). Compared as they are, translation, field of view and depth carry
+    an error of the size of D's spread that no image can reduce. Here the prediction is re-posed at the GT
+    distance: t -> s·t, the field of view narrowed so that the object's image keeps its size (tan(fov/2)
+    -> tan(fov/2) / s) and the depth shifted with the camera (z -> z + (s - 1)·t_z), s = ‖t_gt‖ / ‖t_pred‖
+    (no gradient; clamped to [0.2, 5] for a fresh camera head). What stays is what the image shows: direction, rotation, the object's extent in view
+    and its depth relief. `pose`, `target` `[B, S, 9]` (absT_quaR_FoV), depth `[B, S, H, W, 1]` or None."""
+    t = pose[..., :3]
+    s = (target[..., :3].norm(dim=-1) / t.norm(dim=-1).clamp(min=1e-3)).clamp(0.2, 5.0).detach()
+    fov = 2 * torch.atan(torch.tan(pose[..., 7:].clamp(1e-3, 3.1) / 2) / s[..., None])
+    aligned = torch.cat([t * s[..., None], pose[..., 3:7], fov], -1)
+    if depth is None:
+        return aligned, None
+    shift = ((s - 1) * t[..., 2]).detach()
+    return aligned, depth + shift[..., None, None, None]
+
+
+def distance_loss(pose: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """|log ‖t_pred‖ - log ‖t_gt‖|: what is left of the distance once `align_distance` takes it out of the
+    other terms (its optimum is the median distance of the views that look alike)."""
+    return (torch.log(pose[..., :3].norm(dim=-1).clamp(min=1e-3)) - torch.log(target[..., :3].norm(dim=-1))).abs().mean()
+
+
 def depth_route_points(out: dict, b: dict) -> torch.Tensor:
     """World points `[B, S, H, W, 3]` of the predicted depth × the predicted cameras (rotation, translation,
     focal from the encoding; principal point of the cut image, as the data's K has it)."""
@@ -304,11 +337,16 @@ def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((ra * rb).sum() / den) if den > 0 else float("nan")
 
 
-def forward_losses(model: VGGT, b: dict, bf16: bool) -> tuple[dict, dict]:
+def forward_losses(model: VGGT, b: dict, bf16: bool, aligned: bool = False) -> tuple[dict, dict]:
+    """The training losses (module doc). With `aligned`, translation, field of view and depth are compared
+    after `align_distance`, and `DISTANCE_WEIGHT` × `distance_loss` learns the distance itself."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         out = model(b["images"])
     valid = b["valid"]
-    dc, dr, dg, _ = regression_terms(out["depth"].float(), b["depth"][..., None], out["depth_conf"].float(), valid)
+    depth = out["depth"].float()
+    if aligned:
+        _, depth = align_distance(out["pose_enc"].float(), depth, b["pose"])
+    dc, dr, dg, _ = regression_terms(depth, b["depth"][..., None], out["depth_conf"].float(), valid)
     pc, pr, pg, p_err = regression_terms(out["world_points"].float(), b["points"], out["world_points_conf"].float(),
                                          valid)
     its = out["pose_enc_list"]
@@ -316,12 +354,16 @@ def forward_losses(model: VGGT, b: dict, bf16: bool) -> tuple[dict, dict]:
     lt = lr = lf = 0.0
     for i, p in enumerate(its):
         w = 0.6 ** (n - 1 - i)
-        t_, r_, f_ = camera_loss(p.float(), b["pose"])
+        p = align_distance(p.float(), None, b["pose"])[0] if aligned else p.float()
+        t_, r_, f_ = camera_loss(p, b["pose"])
         lt, lr, lf = lt + w * t_, lr + w * r_, lf + w * f_
     l_cam = (lt + lr + 0.5 * lf) / n
     total = dc + dr + dg + pc + pr + pg + CAMERA_WEIGHT * l_cam
     L = dict(total=total, depth_conf=dc, depth_reg=dr, depth_grad=dg, point_conf=pc, point_reg=pr, point_grad=pg,
              camera=l_cam, cam_t=lt / n, cam_r=lr / n, cam_fov=lf / n)
+    if aligned:
+        L["distance"] = distance_loss(out["pose_enc"].float(), b["pose"])
+        L["total"] = total + DISTANCE_WEIGHT * L["distance"]
     return L, out
 
 
@@ -358,6 +400,9 @@ def validate(model: VGGT, val: WorldViews, n: int, bf16: bool, max_ratio: float 
         d_err = (depth_route_points(out, b)[0] - b["points"][0]).norm(dim=-1)[valid]
         m["conf_rho_point"] = spearman(out["world_points_conf"][0].float()[valid], -p_err)
         m["conf_rho_depth"] = spearman(out["depth_conf"][0].float()[valid], -d_err)
+        al_pose = align_distance(out["pose_enc"].float(), None, b["pose"])[0]
+        al = {"pose_enc": al_pose, "depth": align_distance(out["pose_enc"].float(), out["depth"].float(), b["pose"])[1]}
+        m["depthcam_aligned_err"] = float((depth_route_points(al, b)[0] - b["points"][0]).norm(dim=-1)[valid].mean())
         m["origin_err"] = float(b["points"][0][valid].norm(dim=-1).mean())  # a point map of zeros scores this
         rows.append(m)
     model.train()
@@ -415,6 +460,9 @@ def main() -> None:
     ap.add_argument("--init-from", type=Path, default=None, help="VGGT folder or .pt: tensors with matching shapes")
     ap.add_argument("--max-yaw-ratio", type=float, default=1.1,
                     help="train and validate only on shapes whose yaw_alignment_ratio is at most this (0: all)")
+    ap.add_argument("--distance", choices=["aligned", "absolute"], default=None,
+                    help="compare translation, FoV and depth after `align_distance` (fresh runs' default) or as "
+                         "they are (runs started before it); a resumed run keeps its own")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-every", type=int, default=25)
     a = ap.parse_args()
@@ -435,9 +483,13 @@ def main() -> None:
     if ckpt.exists():
         st = T.load_checkpoint(ckpt, model, opt, np_rng)
         C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
+        a.distance = a.distance or st.args.get("distance", "absolute")
+        st.args["distance"] = a.distance
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
-                                                   "init_from": str(a.init_from) if a.init_from else None})
+                                                   "init_from": str(a.init_from) if a.init_from else None,
+                                                   "distance": a.distance or "aligned"})
+        a.distance = st.args["distance"]
         if a.init_from is not None:
             got, total = init_from(model, a.init_from)
             st.args["init_tensors"] = f"{got}/{total}"
@@ -458,7 +510,7 @@ def main() -> None:
     cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(keep), seed=a.seed)
     n_params = sum(p.numel() for p in model.parameters())
     C.log(log, f"size {a.size}: {n_params / 1e6:.2f} M parameters, {len(data)} train / {len(val)} val shapes, "
-               f"{data.views} views each, bf16 {a.bf16}")
+               f"{data.views} views each, bf16 {a.bf16}, distance {a.distance}")
     stop, timer = T.StopFlag(), T.Timer(a.minutes * 60, st.elapsed)
     ema, t_mark, s_mark = None, time.time(), st.step
 
@@ -475,7 +527,7 @@ def main() -> None:
             g["lr"] = T.lr_at_step(st.step, st.total, a.lr, warmup=a.warmup)
         nv = int(np_rng.integers(vmin, vmax + 1))
         b = make_batch(data.cat, keep[cursor.take(a.batch)], nv, np_rng)
-        L, out = forward_losses(model, b, a.bf16)
+        L, out = forward_losses(model, b, a.bf16, aligned=a.distance == "aligned")
         T.optimizer_step(opt, L["total"], model.parameters())
         st.step += 1
         m = geometry_metrics(out, b)
