@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from conftest import TOOLS, load_tool
@@ -341,3 +342,17 @@ def test_conditioner_pretraining_runs_resumes_and_initialises_the_dit(tmp_path):
     subprocess.run(dcmd, check=True, capture_output=True, env=env)
     log = (dit_export / "train.log").read_text()
     assert log.count("conditioner initialised from") == 1  # not again on resume
+
+
+def test_flow_times_uniform_or_logit_normal():
+    gen = lambda: torch.Generator().manual_seed(7)  # noqa: E731
+    u = td.draw_t(20000, gen())
+    assert torch.equal(u, td.draw_t(20000, gen()))  # the run's generator decides the draws
+    assert 0 <= float(u.min()) and float(u.max()) < 1 and abs(float(u.mean()) - 0.5) < 0.01
+    ln = td.draw_t(20000, gen(), "logit-normal", -0.5, 1.0)
+    assert 0 < float(ln.min()) and float(ln.max()) < 1
+    assert float(ln.median()) == pytest.approx(float(torch.sigmoid(torch.tensor(-0.5))), abs=0.01)  # toward noise
+    assert float((ln < 0.35).float().mean()) > 0.45 > float((u < 0.35).float().mean())
+    assert float(torch.logit(ln).std()) == pytest.approx(1.0, abs=0.03)
+    with pytest.raises(ValueError):
+        td.draw_t(4, gen(), "cosine")

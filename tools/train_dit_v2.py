@@ -2,7 +2,7 @@
 
 Flow matching in the latent space of a trained v2 ShapeVAE (`--vae runs/vae_v2-<size>/best.pt`, latents
 times its scale_factor), Hunyuan3D-2.1 convention: x_t = t x1 + (1 - t) x0, x0 ~ N(0, I) noise, x1 data,
-target v = x1 - x0, t ~ U[0, 1].
+target v = x1 - x0, t ~ U[0, 1] (or logit-normal, `--t-sampling`).
 
 Data (tools/make_world_data.py, one plan): `geo_*.npz` for the shapes and `views_*.npz` (`--views V
 --appearance`) for their renders, joined on the plan item.
@@ -193,6 +193,16 @@ def sample_condition(views: dict, rows: np.ndarray, lat: dict[int, torch.Tensor]
     return torch.stack(imgs), torch.stack(rays), torch.stack(lats)
 
 
+def draw_t(n: int, gen: torch.Generator, mode: str = "uniform", mean: float = 0.0, std: float = 1.0) -> torch.Tensor:
+    """Flow times of one batch `[n]`: U[0, 1] (`uniform`), or `logit-normal` as SD3 draws them, sigmoid(N(mean,
+    std)): a negative mean puts more of them near the noise end (t = 0), where a sample's shape is decided."""
+    if mode == "uniform":
+        return torch.rand(n, generator=gen)
+    if mode == "logit-normal":
+        return torch.sigmoid(mean + std * torch.randn(n, generator=gen))
+    raise ValueError(f"t sampling {mode!r}: uniform or logit-normal")
+
+
 def flow_loss(dit: ShapeDiT, cond: MultiViewConditioner, imgs, rays, x1, x0, t, drop, bf16: bool) -> torch.Tensor:
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         ctx = cond(imgs, rays)
@@ -274,6 +284,10 @@ def main() -> None:
     ap.add_argument("--freeze-conditioner-steps", type=int, default=0,
                     help="with --init-conditioner: keep the loaded conditioner fixed for this many steps after it "
                          "was loaded, so the DiT's cross-attention learns to read a fixed target first")
+    ap.add_argument("--t-sampling", choices=["uniform", "logit-normal"], default=None,
+                    help="how flow times are drawn (`draw_t`; a run keeps its own, uniform before this option)")
+    ap.add_argument("--t-logit-mean", type=float, default=None, help="logit-normal mean (0; < 0 toward noise)")
+    ap.add_argument("--t-logit-std", type=float, default=None, help="logit-normal std (1)")
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
     ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
@@ -337,6 +351,13 @@ def main() -> None:
     C.log(log, f"size {a.size}: DiT {sum(p.numel() for p in model.dit.parameters()) / 1e6:.2f} M, conditioner "
                f"{sum(p.numel() for p in model.cond.parameters()) / 1e6:.2f} M; {len(rows)} train shapes with views, "
                f"{len(joined(val_views, val_lat)) if len(val_views) else 0} val; bf16 {bf16}")
+    for k, default in (("t_sampling", "uniform"), ("t_logit_mean", 0.0), ("t_logit_std", 1.0)):
+        if getattr(a, k) is None:  # a run keeps its own (runs before the option: uniform)
+            setattr(a, k, st.args.get(k, default))
+        st.args[k] = getattr(a, k)
+    t_draw = (a.t_sampling, a.t_logit_mean, a.t_logit_std)
+    C.log(log, f"flow times: {a.t_sampling}" + (f" (mean {a.t_logit_mean}, std {a.t_logit_std})"
+                                               if a.t_sampling != "uniform" else ""))
     gen = torch.Generator().manual_seed(a.seed * 1000 + st.step)
     stop, timer = T.StopFlag(), T.Timer(a.minutes * 60, st.elapsed)
     title = f"DiT v2-{a.size}: flow-matching MSE"
@@ -348,7 +369,7 @@ def main() -> None:
         nv = int(np_rng.integers(1, MAX_VIEWS + 1))
         imgs, rays, x1 = sample_condition(views.cat, rows[cursor.take(a.batch)], lat, nv, np_rng)
         x0 = torch.randn(x1.shape, generator=gen)
-        t = torch.rand(a.batch, generator=gen)
+        t = draw_t(a.batch, gen, *t_draw)
         drop = torch.rand(a.batch, generator=gen) < a.cond_dropout
         loss = flow_loss(model.dit, model.cond, imgs, rays, x1, x0, t, drop, bf16)
         T.optimizer_step(opt, loss, model.parameters())

@@ -20,10 +20,11 @@ conf·‖err‖ − α·log(conf) (α = 0.2; its optimum is conf = α / err, so 
 quantile dropped), + the multi-scale gradient term (4 scales, L1 of the error's finite differences);
 + 5 × the camera loss: L1 of translation (1.0) + rotation compared as MATRICES (1.0: q and −q are one
 rotation) + field of view (0.5), over the camera head's 4 iterations weighted 0.6^(3−i), averaged.
-`--distance aligned` (fresh runs' default): translation, field of view and depth are compared after
+`--distance aligned` (default `absolute`): translation, field of view and depth are compared after
 `align_distance` moves each predicted camera to the GT camera's distance (the one quantity a cropped
 render hardly shows), and 0.5 × |log-distance error| learns the distance on its own; `depthcam_aligned_err`
-is the depth route's error so aligned.
+is the depth route's error so aligned. Measured (1,000 steps from v1, 1 thread): no gain in the point
+error, and the distance, held only by the log term, drifts (val depth L1 7.5 -> 15.8): not the default.
 bf16 autocast over the network with fp32 master weights (the heads run in fp32 inside the model);
 `--fp32` to compare. Schedule by step (tools/train_common.py: warm-up + cosine).
 
@@ -461,8 +462,8 @@ def main() -> None:
     ap.add_argument("--max-yaw-ratio", type=float, default=1.1,
                     help="train and validate only on shapes whose yaw_alignment_ratio is at most this (0: all)")
     ap.add_argument("--distance", choices=["aligned", "absolute"], default=None,
-                    help="compare translation, FoV and depth after `align_distance` (fresh runs' default) or as "
-                         "they are (runs started before it); a resumed run keeps its own")
+                    help="compare translation, FoV and depth after `align_distance`, or as they are (the default); "
+                         "a resumed run keeps its own")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-every", type=int, default=25)
     a = ap.parse_args()
@@ -488,7 +489,7 @@ def main() -> None:
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
                                                    "init_from": str(a.init_from) if a.init_from else None,
-                                                   "distance": a.distance or "aligned"})
+                                                   "distance": a.distance or "absolute"})
         a.distance = st.args["distance"]
         if a.init_from is not None:
             got, total = init_from(model, a.init_from)
