@@ -144,7 +144,8 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     report = tmp_path / "samples.json"
     subprocess.run([sys.executable, str(TOOLS / "eval_dit_v2.py"), str(export / "best.pt"), "--vae", str(vae),
                     "--data", str(data), "--latents", str(tmp_path / "lat"), "--shapes", "2", "--steps", "2",
-                    "--resolution", "16", "--unconditional", "--pad", "--seen-tol", "1.0", "--json", str(report)],
+                    "--resolution", "16", "--unconditional", "--pad", "--seen-tol", "1.0", "--from-path", "0.3,0.999",
+                    "--json", str(report)],
                    check=True, capture_output=True,
                    env=env)
     rep = json.loads(report.read_text())
@@ -158,6 +159,11 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     assert rep["pad_skipped"] == [] and [r["item"] for r in rep["ceiling_half"]] == [0, 1]
     assert [r["item"] for r in ex["rows_pad"]] == [0, 1]
     assert all(r["roundtrip_rmse"] >= 0 for r in ex["rows_half_roundtrip"])
+    # --from-path: a start next to the shape's own latent decodes like the VAE ceiling
+    assert sorted(ex["rows_from_path"]) == ["0.3", "0.999"]
+    near = ex["rows_from_path"]["0.999"]
+    assert [r["item"] for r in near] == [0, 1]
+    assert all(abs(r["cd"] - c["cd"]) < 0.02 * max(c["cd"], 0.05) for r, c in zip(near, rep["ceiling"]))
     assert all(0 < r["seen_points"] < 1024 for r in rep["ceiling_half"])  # the front of the sphere only
 
     ship = load_tool("ship_tiny")

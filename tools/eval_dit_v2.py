@@ -11,6 +11,9 @@ same shapes, views and noise, so runs and steps compare like for like.
 Also per export, on the same shapes: the trainer's validation flow MSE with the condition and with the
 context zeroed (CFG's unconditional branch). Their difference is what the images and rays buy the DiT; a
 DiT that ignores its condition samples the world's prior whatever it is shown.
+`--from-path T0,...`: also, per t0, the sample that starts at x_t0 = t0·x1 + (1 − t0)·x0 (x1 the shape's encoded
+latent, x0 the same seeded noise) and integrates the grid's intervals above t0: 0 scores like the plain sample,
+near 1 like the ceiling, and the t0 where the score falls is where sampling loses the shape.
 `--pad`: also the pipeline's `pad` initialisation (method.md §3) from the GT visible surface, like `rpg bench
 --gt-points --init pad`: the shape's surface samples seen by the four views (z-buffer test against the rendered
 depth), resampled to pc_size (seed 0), T/2 FPS queries from index 0, the posterior mean × scale_factor,
@@ -137,9 +140,15 @@ def main() -> None:
                          "condition scores better with it")
     ap.add_argument("--pad", action="store_true",
                     help="also the pad initialisation from the GT visible surface (module doc)")
+    ap.add_argument("--from-path", default="",
+                    help="comma list of t0 in (0, 1): also sample from x_t0 = t0 x1 + (1 - t0) x0 on the path to the "
+                         "shape's own latent (module doc)")
     ap.add_argument("--seen-tol", type=float, default=0.03,
                     help="--pad: a surface sample is seen when the rendered depth at its pixel is within this")
     a = ap.parse_args()
+    starts = [float(x) for x in a.from_path.split(",") if x.strip()]
+    if any(not 0 < t0 < 1 for t0 in starts):
+        raise SystemExit(f"--from-path: each t0 must lie in (0, 1), got {a.from_path}")
     torch.set_num_threads(a.threads)
     vx = torch.load(a.vae, weights_only=False)
     vae = ShapeVAE(**vx["params"]).eval()
@@ -185,6 +194,7 @@ def main() -> None:
         cond.load_state_dict(dx["conditioner"])
         mse_c, mse_u = D.validate(dit, cond, views.cat, lat, len(rows), False, uncond=True)
         rows_out, rows_uncond, rows_pad, rows_half = [], [], [], []
+        rows_path: dict[str, list[dict]] = {str(t0): [] for t0 in starts}
         for n, (item, imgs, rays, j, gt) in enumerate([] if a.no_samples else cases):
             ctx = cond(imgs, rays).detach()
             if item in half:  # the pipeline's pad: invert the visible half alone, pad with random tokens, sample
@@ -198,6 +208,15 @@ def main() -> None:
                 rows_pad.append({"item": item, **score(vae, z_pad, scale, gt, a.resolution)})
                 rows_half.append({"item": item, **score(vae, z_half, scale, gt, a.resolution),
                                   "roundtrip_rmse": float((z_half - half[item]).square().mean().sqrt())})
+            for t0 in starts:  # part of the way along the path to this shape: what the DiT keeps of it
+                with torch.no_grad():
+                    v = make_velocity(dit, ctx, guidance=1.0)
+                    grid = uniform_grid(a.steps)
+                    ts = torch.cat([torch.tensor([t0]), grid[grid > t0]])
+                    x1 = lat[item][j].float()
+                    noise = torch.randn(x1.shape, generator=torch.Generator().manual_seed(1000 + n))
+                    z = sample(v, (t0 * x1 + (1 - t0) * noise)[None], ts, order=a.order)[0]
+                rows_path[str(t0)].append({"item": item, **score(vae, z, scale, gt, a.resolution)})
             for out, c in [(rows_out, ctx)] + ([(rows_uncond, torch.zeros_like(ctx))] if a.unconditional else []):
                 with torch.no_grad():
                     v = make_velocity(dit, c, guidance=1.0)
@@ -208,6 +227,7 @@ def main() -> None:
                                         "weights": dx["meta"].get("weights", "raw"), "rows": rows_out,
                                         "flow_mse": {"conditional": mse_c, "unconditional": mse_u},
                                         **({"rows_unconditional": rows_uncond} if a.unconditional else {}),
+                                        **({"rows_from_path": rows_path} if starts else {}),
                                         **({"rows_pad": rows_pad, "rows_half_roundtrip": rows_half} if a.pad else {})}
     report["seconds"] = round(time.perf_counter() - t0, 1)
 
@@ -228,6 +248,8 @@ def main() -> None:
               f"(gain {fm['unconditional'] - fm['conditional']:.4f})")
         if e.get("rows_unconditional"):
             print(f"    the same noise, context zeroed: {summary(e['rows_unconditional'])}")
+        for t0, rs in e.get("rows_from_path", {}).items():
+            print(f"    from x_t0 on the path to the shape's latent, t0 = {t0}: {summary(rs)}")
         if e.get("rows_pad"):
             rt = np.mean([x["roundtrip_rmse"] for x in e["rows_half_roundtrip"]])
             print(f"    pad (visible half inverted + T/2 random): {summary(e['rows_pad'])}")

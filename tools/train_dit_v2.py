@@ -353,7 +353,7 @@ def main() -> None:
                f"{len(joined(val_views, val_lat)) if len(val_views) else 0} val; bf16 {bf16}")
     for k, default in (("t_sampling", "uniform"), ("t_logit_mean", 0.0), ("t_logit_std", 1.0)):
         if getattr(a, k) is None:  # a run keeps its own (runs before the option: uniform)
-            setattr(a, k, st.args.get(k, default))
+            setattr(a, k, default if st.args.get(k) is None else st.args[k])
         st.args[k] = getattr(a, k)
     t_draw = (a.t_sampling, a.t_logit_mean, a.t_logit_std)
     C.log(log, f"flow times: {a.t_sampling}" + (f" (mean {a.t_logit_mean}, std {a.t_logit_std})"
