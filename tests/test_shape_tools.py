@@ -335,7 +335,7 @@ def test_conditioner_pretraining_runs_resumes_and_initialises_the_dit(tmp_path):
     dcmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--size", "s", "--vae", str(vae), "--total-steps", "2",
             "--warmup", "1", "--val-every", "5", "--batch", "2", "--threads", "1", "--data", str(data), "--run",
             str(dit_run), "--export", str(dit_export), "--latents", str(tmp_path / "lat"), "--init-conditioner",
-            str(export / "best.pt"), "--freeze-conditioner-steps", "5"]
+            str(export / "best.pt"), "--freeze-conditioner-steps", "5", "--pair-tokens"]
     subprocess.run(dcmd, check=True, capture_output=True, env=env)
     ck = torch.load(dit_run / "ckpt.pt", weights_only=False)
     assert ck["run"]["step"] == 2 and ck["run"]["args"]["init_conditioner_step"] == 0
@@ -348,6 +348,7 @@ def test_conditioner_pretraining_runs_resumes_and_initialises_the_dit(tmp_path):
     subprocess.run(dcmd, check=True, capture_output=True, env=env)
     log = (dit_export / "train.log").read_text()
     assert log.count("conditioner initialised from") == 1  # not again on resume
+    assert log.count("data tokens paired with the noise tokens") == 2 and ck["run"]["args"]["pair_tokens"] is True
 
 
 def test_flow_times_uniform_or_logit_normal():
@@ -362,3 +363,17 @@ def test_flow_times_uniform_or_logit_normal():
     assert float(torch.logit(ln).std()) == pytest.approx(1.0, abs=0.03)
     with pytest.raises(ValueError):
         td.draw_t(4, gen(), "cosine")
+
+
+def test_pair_tokens_reorders_each_set_onto_its_noise():
+    g = torch.Generator().manual_seed(3)
+    x0 = torch.randn(2, 32, 8, generator=g)
+    perm = torch.stack([torch.randperm(32, generator=g) for _ in range(2)])
+    x1 = torch.stack([x0[b, perm[b]] for b in range(2)]) + 0.01 * torch.randn(2, 32, 8, generator=g)
+    paired = td.pair_tokens(x1, x0)
+    assert torch.allclose(paired, x0, atol=0.05)  # a shuffled copy of the noise goes back to the noise's order
+    for b in range(2):  # always a reordering of the same set
+        assert torch.equal(paired[b][torch.argsort(paired[b][:, 0])], x1[b][torch.argsort(x1[b][:, 0])])
+    far = torch.randn(2, 32, 8, generator=g) * 2 + 1
+    cost = lambda z: float((z - x0).square().sum())  # noqa: E731
+    assert cost(td.pair_tokens(far, x0)) < cost(far)  # never farther than the order it came in

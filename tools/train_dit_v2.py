@@ -2,7 +2,8 @@
 
 Flow matching in the latent space of a trained v2 ShapeVAE (`--vae runs/vae_v2-<size>/best.pt`, latents
 times its scale_factor), Hunyuan3D-2.1 convention: x_t = t x1 + (1 - t) x0, x0 ~ N(0, I) noise, x1 data,
-target v = x1 - x0, t ~ U[0, 1] (or logit-normal, `--t-sampling`).
+target v = x1 - x0, t ~ U[0, 1] (or logit-normal, `--t-sampling`); `--pair-tokens` reorders each target
+latent's tokens onto its noise tokens (`pair_tokens`: the same set, an optimal-transport coupling within it).
 
 Data (tools/make_world_data.py, one plan): `geo_*.npz` for the shapes and `views_*.npz` (`--views V
 --appearance`) for their renders, joined on the plan item.
@@ -203,6 +204,24 @@ def draw_t(n: int, gen: torch.Generator, mode: str = "uniform", mean: float = 0.
     raise ValueError(f"t sampling {mode!r}: uniform or logit-normal")
 
 
+def pair_tokens(x1: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+    """Data latents `[B, T, C]` with each sample's tokens reordered onto the noise tokens `x0` they are paired
+    with: the assignment of least total squared distance (scipy's linear_sum_assignment, float64).
+
+    A latent is a set: the VAE decoder and the DiT (no position embedding) treat any order of its tokens alike,
+    so the reordered latent is the same shape. Paired so, the straight path from each noise token runs to a
+    near data token (optimal-transport coupling within one set) instead of a random one, and the velocity
+    target near t = 0 says which token goes where rather than only the set's mean token."""
+    from scipy.optimize import linear_sum_assignment
+
+    out = torch.empty_like(x1)
+    for b in range(x1.shape[0]):
+        cost = torch.cdist(x0[b].double(), x1[b].double()).square().numpy()
+        rows, cols = linear_sum_assignment(cost)
+        out[b, torch.from_numpy(rows)] = x1[b, torch.from_numpy(cols)]
+    return out
+
+
 def flow_loss(dit: ShapeDiT, cond: MultiViewConditioner, imgs, rays, x1, x0, t, drop, bf16: bool) -> torch.Tensor:
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         ctx = cond(imgs, rays)
@@ -288,6 +307,9 @@ def main() -> None:
                     help="how flow times are drawn (`draw_t`; a run keeps its own, uniform before this option)")
     ap.add_argument("--t-logit-mean", type=float, default=None, help="logit-normal mean (0; < 0 toward noise)")
     ap.add_argument("--t-logit-std", type=float, default=None, help="logit-normal std (1)")
+    ap.add_argument("--pair-tokens", action="store_const", const=True, default=None,
+                    help="reorder each target latent's tokens onto its noise tokens (`pair_tokens`; a run keeps "
+                         "its own). The val flow MSE stays unpaired: compare such runs by their samples")
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
     ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
@@ -351,13 +373,14 @@ def main() -> None:
     C.log(log, f"size {a.size}: DiT {sum(p.numel() for p in model.dit.parameters()) / 1e6:.2f} M, conditioner "
                f"{sum(p.numel() for p in model.cond.parameters()) / 1e6:.2f} M; {len(rows)} train shapes with views, "
                f"{len(joined(val_views, val_lat)) if len(val_views) else 0} val; bf16 {bf16}")
-    for k, default in (("t_sampling", "uniform"), ("t_logit_mean", 0.0), ("t_logit_std", 1.0)):
+    for k, default in (("t_sampling", "uniform"), ("t_logit_mean", 0.0), ("t_logit_std", 1.0), ("pair_tokens", False)):
         if getattr(a, k) is None:  # a run keeps its own (runs before the option: uniform)
             setattr(a, k, default if st.args.get(k) is None else st.args[k])
         st.args[k] = getattr(a, k)
     t_draw = (a.t_sampling, a.t_logit_mean, a.t_logit_std)
     C.log(log, f"flow times: {a.t_sampling}" + (f" (mean {a.t_logit_mean}, std {a.t_logit_std})"
-                                               if a.t_sampling != "uniform" else ""))
+                                               if a.t_sampling != "uniform" else "")
+          + ("; data tokens paired with the noise tokens" if a.pair_tokens else ""))
     gen = torch.Generator().manual_seed(a.seed * 1000 + st.step)
     stop, timer = T.StopFlag(), T.Timer(a.minutes * 60, st.elapsed)
     title = f"DiT v2-{a.size}: flow-matching MSE"
@@ -369,6 +392,8 @@ def main() -> None:
         nv = int(np_rng.integers(1, MAX_VIEWS + 1))
         imgs, rays, x1 = sample_condition(views.cat, rows[cursor.take(a.batch)], lat, nv, np_rng)
         x0 = torch.randn(x1.shape, generator=gen)
+        if a.pair_tokens:
+            x1 = pair_tokens(x1, x0)
         t = draw_t(a.batch, gen, *t_draw)
         drop = torch.rand(a.batch, generator=gen) < a.cond_dropout
         loss = flow_loss(model.dit, model.cond, imgs, rays, x1, x0, t, drop, bf16)
