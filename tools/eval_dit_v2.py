@@ -146,9 +146,12 @@ def main() -> None:
     ap.add_argument("--seen-tol", type=float, default=0.03,
                     help="--pad: a surface sample is seen when the rendered depth at its pixel is within this")
     a = ap.parse_args()
-    starts = [float(x) for x in a.from_path.split(",") if x.strip()]
+    try:
+        starts = [float(x) for x in a.from_path.split(",") if x.strip()]
+    except ValueError:
+        starts = [-1.0]
     if any(not 0 < t0 < 1 for t0 in starts):
-        raise SystemExit(f"--from-path: each t0 must lie in (0, 1), got {a.from_path}")
+        ap.error(f"--from-path: a comma list of t0 in (0, 1), got {a.from_path!r}")
     torch.set_num_threads(a.threads)
     vx = torch.load(a.vae, weights_only=False)
     vae = ShapeVAE(**vx["params"]).eval()
@@ -197,6 +200,7 @@ def main() -> None:
         rows_path: dict[str, list[dict]] = {str(t0): [] for t0 in starts}
         for n, (item, imgs, rays, j, gt) in enumerate([] if a.no_samples else cases):
             ctx = cond(imgs, rays).detach()
+            noise = torch.randn(lat[item][j].shape, generator=torch.Generator().manual_seed(1000 + n))
             if item in half:  # the pipeline's pad: invert the visible half alone, pad with random tokens, sample
                 with torch.no_grad():
                     v = make_velocity(dit, ctx, guidance=1.0)
@@ -214,13 +218,11 @@ def main() -> None:
                     grid = uniform_grid(a.steps)
                     ts = torch.cat([torch.tensor([t0]), grid[grid > t0]])
                     x1 = lat[item][j].float()
-                    noise = torch.randn(x1.shape, generator=torch.Generator().manual_seed(1000 + n))
                     z = sample(v, (t0 * x1 + (1 - t0) * noise)[None], ts, order=a.order)[0]
                 rows_path[str(t0)].append({"item": item, **score(vae, z, scale, gt, a.resolution)})
             for out, c in [(rows_out, ctx)] + ([(rows_uncond, torch.zeros_like(ctx))] if a.unconditional else []):
                 with torch.no_grad():
                     v = make_velocity(dit, c, guidance=1.0)
-                    noise = torch.randn(lat[item][j].shape, generator=torch.Generator().manual_seed(1000 + n))
                     z = sample(v, noise[None], uniform_grid(a.steps), order=a.order)[0]
                 out.append({"item": item, **score(vae, z, scale, gt, a.resolution)})
         report["exports"][str(path)] = {"step": dx["meta"].get("step"), "val": dx["meta"].get("val"),

@@ -401,8 +401,8 @@ def validate(model: VGGT, val: WorldViews, n: int, bf16: bool, max_ratio: float 
         d_err = (depth_route_points(out, b)[0] - b["points"][0]).norm(dim=-1)[valid]
         m["conf_rho_point"] = spearman(out["world_points_conf"][0].float()[valid], -p_err)
         m["conf_rho_depth"] = spearman(out["depth_conf"][0].float()[valid], -d_err)
-        al_pose = align_distance(out["pose_enc"].float(), None, b["pose"])[0]
-        al = {"pose_enc": al_pose, "depth": align_distance(out["pose_enc"].float(), out["depth"].float(), b["pose"])[1]}
+        al_pose, al_depth = align_distance(out["pose_enc"].float(), out["depth"].float(), b["pose"])
+        al = {"pose_enc": al_pose, "depth": al_depth}
         m["depthcam_aligned_err"] = float((depth_route_points(al, b)[0] - b["points"][0]).norm(dim=-1)[valid].mean())
         m["origin_err"] = float(b["points"][0][valid].norm(dim=-1).mean())  # a point map of zeros scores this
         rows.append(m)
