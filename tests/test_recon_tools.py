@@ -147,6 +147,23 @@ def test_spearman_and_rotation_metrics():
     assert len(br.relative_rotation_errors_deg(w_pred, w_gt)) == 6
 
 
+def test_camera_elevation_is_the_centres_height_angle_and_ignores_yaw():
+    # look_at puts the camera at `c` looking at the origin: elevation = asin(c_y / |c|)
+    for c, want in [((0.0, 2.0, 2.0), 45.0), ((3.0, -3.0 * math.sqrt(3), 0.0), -60.0), ((0.0, 0.0, 5.0), 0.0)]:
+        w = torch.from_numpy(look_at(np.array(c)))
+        assert float(tv.camera_elevations_deg(w)) == pytest.approx(want, abs=1e-4)
+    w = torch.from_numpy(np.stack([look_at(np.array([4 * math.sin(a), 1.5, 4 * math.cos(a)])) for a in np.linspace(0, 6, 5)]))
+    el = tv.camera_elevations_deg(w)
+    assert torch.allclose(el, el[0].expand(5), atol=1e-4)  # a turn about Y keeps the elevation
+    assert float(el[0]) == pytest.approx(math.degrees(math.atan2(1.5, 4.0)), abs=1e-4)
+    # the pose encoding's round trip: pose_w2c gives back the camera the encoding came from
+    from rpg_cli.models.vggt.pose_enc import extri_intri_to_pose_encoding
+
+    K = torch.tensor([[100.0, 0, 56], [0, 100.0, 56], [0, 0, 1]]).expand(5, 3, 3)
+    pose = extri_intri_to_pose_encoding(w[None, :, :3], K[None], (112, 112))[0]
+    assert torch.allclose(tv.pose_w2c(pose), w[:, :3], atol=1e-5)
+
+
 def test_init_from_copies_matching_tensors_only(tmp_path):
     from rpg_cli.models.vggt.vggt import VGGT, save_pretrained
 

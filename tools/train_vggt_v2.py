@@ -34,7 +34,9 @@ SIGTERM/SIGINT saves and exits. Every `--val-every` steps: validation on the fir
 shapes, 4 fixed views each (0, 3, 6, 9): `val` = ½ (point-head error + depth × predicted-camera error),
 mean Euclidean distance to the GT points over foreground pixels, canonical units, no alignment (the
 frame the VAE encodes in; `origin_err`, the mean distance of those GT points from the origin, is what a
-point map of zeros would score); also depth L1, median absolute / relative rotation error (°) and the mean
+point map of zeros would score); also depth L1, median absolute / relative rotation error (°), the median
+error of the cameras' elevation above the canonical XZ plane (`elev_err_deg`: the up direction, which every
+view shows, unlike the yaw of a symmetric shape) and the mean
 Spearman ρ between confidence and −error. The best weights by `val` go to runs/vggt_v2-<size>/best.pt
 ({config with its rpg block, state_dict, meta}); `python tools/ship_tiny.py vggt runs/vggt_v2-<size>/best.pt`
 ships them in the official layout.
@@ -325,6 +327,19 @@ def relative_angles_deg(R_pred: torch.Tensor, R_gt: torch.Tensor) -> torch.Tenso
     return rotation_angles_deg(rel_p, rel_g)
 
 
+def camera_elevations_deg(w2c: torch.Tensor) -> torch.Tensor:
+    """World-from-camera centres' elevation above the canonical XZ plane (Y up), degrees: w2c `[..., 3|4, 4]`
+    (or `[..., 3, 3]` rotation + translation given as the last column) -> `[...]`. A turn about Y keeps it."""
+    R, t = w2c[..., :3, :3], w2c[..., :3, 3]
+    c = -(R.transpose(-1, -2) @ t[..., None])[..., 0]
+    return torch.rad2deg(torch.asin((c[..., 1] / c.norm(dim=-1).clamp(min=1e-9)).clamp(-1, 1)))
+
+
+def pose_w2c(pose: torch.Tensor) -> torch.Tensor:
+    """absT_quaR_FoV encodings `[..., 9]` -> w2c `[..., 3, 4]` (rotation from the normalised quaternion)."""
+    return torch.cat([rotation_matrices(pose), pose[..., :3, None]], -1)
+
+
 def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
     """Spearman rank correlation of two 1-D tensors (ties broken by order; continuous values)."""
     if a.numel() < 3:
@@ -396,6 +411,8 @@ def validate(model: VGGT, val: WorldViews, n: int, bf16: bool, max_ratio: float 
         m = geometry_metrics(out, b)
         R_p, R_g = rotation_matrices(out["pose_enc"][0].float()), b["w2c"][0, :, :3, :3]
         m["rel_rot_err_deg"] = float(relative_angles_deg(R_p, R_g).median()) if len(views) > 1 else 0.0
+        el_p, el_g = camera_elevations_deg(pose_w2c(out["pose_enc"][0].float())), camera_elevations_deg(b["w2c"][0])
+        m["elev_err_deg"] = float((el_p - el_g).abs().median())  # the up direction, which any single view shows
         valid = b["valid"][0]
         p_err = (out["world_points"][0].float() - b["points"][0]).norm(dim=-1)[valid]
         d_err = (depth_route_points(out, b)[0] - b["points"][0]).norm(dim=-1)[valid]
