@@ -349,6 +349,23 @@ def test_conditioner_pretraining_runs_resumes_and_initialises_the_dit(tmp_path):
     log = (dit_export / "train.log").read_text()
     assert log.count("conditioner initialised from") == 1  # not again on resume
     assert log.count("data tokens paired with the noise tokens") == 2 and ck["run"]["args"]["pair_tokens"] is True
+    # a paired run is validated, and its best weights chosen, with its targets paired
+    hist = json.loads((dit_run / "curve.json").read_text())
+    assert hist and all(h["val_paired"] > 0 and h["val_ema_paired_uncond"] > 0 and "val" not in h for h in hist)
+    assert ck["run"]["args"]["best_metric"] == "val_paired" and ck["run"]["best_val"] == pytest.approx(
+        min(min(h["val_paired"], h["val_ema_paired"]) for h in hist))
+    assert (dit_export / "best.pt").exists() and "now chosen by" not in log
+    # an unpaired run that turns pairing on starts its best anew
+    plain_run = tmp_path / "checkpoints" / "dit_v2-plain"
+    pcmd = [c for c in dcmd if c not in ("--pair-tokens",)]
+    pcmd[pcmd.index(str(dit_run))] = str(plain_run)
+    subprocess.run(pcmd, check=True, capture_output=True, env=env)
+    assert "val" in json.loads((plain_run / "curve.json").read_text())[-1]
+    subprocess.run(pcmd + ["--extend-to", "3", "--pair-tokens"], check=True, capture_output=True, env=env)
+    log = (dit_export / "train.log").read_text()
+    assert "best weights now chosen by val_paired" in log
+    last = json.loads((plain_run / "curve.json").read_text())[-1]
+    assert last["step"] == 3 and "val_paired" in last
 
 
 def test_flow_times_uniform_or_logit_normal():

@@ -18,7 +18,9 @@ Data (tools/make_world_data.py, one plan): `geo_*.npz` for the shapes and `views
   runs/dit_v2_latents/<split>/<vae tag>/lat_<item>.pt, fp16), shared by every run on the same VAE file.
 - 10 % condition dropout (the context zeroed) for classifier-free guidance.
 - Validation: the flow-matching MSE on the first `--val-shapes` val items at fixed draws (noise, t on a
-  grid, 4 views), so runs of different sizes compare at equal wall time.
+  grid, 4 views), so runs of different sizes compare at equal wall time. A `--pair-tokens` run validates
+  with its targets paired too (`val_paired`, `val_ema_paired`, `val_ema_paired_uncond` in the curve) and
+  chooses its best weights by that; a run that turns pairing on starts its best anew (logged).
 
 Resumable as the other v2 trainers (tools/train_common.py): `checkpoints/dit_v2-<size>/ckpt.pt` + curve;
 the best weights by validation loss go to runs/dit_v2-<size>/best.pt with the VAE's lineage; tools/ship_tiny.py
@@ -204,6 +206,10 @@ def draw_t(n: int, gen: torch.Generator, mode: str = "uniform", mean: float = 0.
     raise ValueError(f"t sampling {mode!r}: uniform or logit-normal")
 
 
+VAL_KEYS = ("val", "val_ema", "val_ema_uncond")  # curve keys: raw, weight EMA, weight EMA with the context zeroed
+VAL_KEYS_PAIRED = ("val_paired", "val_ema_paired", "val_ema_paired_uncond")  # the same, targets paired
+
+
 def pair_tokens(x1: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
     """Data latents `[B, T, C]` with each sample's tokens reordered onto the noise tokens `x0` they are paired
     with: the assignment of least total squared distance (scipy's linear_sum_assignment, float64).
@@ -232,10 +238,13 @@ def flow_loss(dit: ShapeDiT, cond: MultiViewConditioner, imgs, rays, x1, x0, t, 
 
 
 @torch.no_grad()
-def validate(dit, cond, views: dict, lat: dict, n: int, bf16: bool, uncond: bool = False) -> float | tuple[float, float]:
+def validate(dit, cond, views: dict, lat: dict, n: int, bf16: bool, uncond: bool = False,
+             paired: bool = False) -> float | tuple[float, float]:
     """Flow MSE on the first n val items: 4 views, t on a fixed grid, fixed noise. With `uncond`, also the
     MSE of the same draws with the context zeroed (CFG's unconditional branch) -> (conditional, unconditional):
-    their difference is what the images and rays buy the DiT."""
+    their difference is what the images and rays buy the DiT. With `paired`, each target's tokens are first
+    reordered onto their noise (`pair_tokens`), the objective a `--pair-tokens` run trains: it compares only
+    with other paired values."""
     dit.eval()
     cond.eval()
     rng = np.random.default_rng(4321)
@@ -247,11 +256,12 @@ def validate(dit, cond, views: dict, lat: dict, n: int, bf16: bool, uncond: bool
         imgs, rays, x1 = sample_condition(views, rr, lat, MAX_VIEWS, rng)
         for t_val in (0.2, 0.5, 0.8):
             x0 = torch.randn(x1.shape, generator=gen)
+            target = pair_tokens(x1, x0) if paired else x1
             t = torch.full((len(rr),), t_val)
             drop = torch.zeros(len(rr), dtype=torch.bool)
-            losses.append(flow_loss(dit, cond, imgs, rays, x1, x0, t, drop, bf16).item() * len(rr))
+            losses.append(flow_loss(dit, cond, imgs, rays, target, x0, t, drop, bf16).item() * len(rr))
             if uncond:
-                losses_u.append(flow_loss(dit, cond, imgs, rays, x1, x0, t, ~drop, bf16).item() * len(rr))
+                losses_u.append(flow_loss(dit, cond, imgs, rays, target, x0, t, ~drop, bf16).item() * len(rr))
     dit.train()
     cond.train()
     den = 3 * max(len(rows), 1)
@@ -378,6 +388,14 @@ def main() -> None:
             setattr(a, k, default if st.args.get(k) is None else st.args[k])
         st.args[k] = getattr(a, k)
     t_draw = (a.t_sampling, a.t_logit_mean, a.t_logit_std)
+    # the validation a run is judged by: a paired run's unpaired MSE keeps the random coupling's floor (the
+    # velocity near t = 0 can only point at the mean token), so it says nothing of what the run learns
+    val_keys = VAL_KEYS_PAIRED if a.pair_tokens else VAL_KEYS
+    if st.args.get("best_metric", VAL_KEYS[0]) != val_keys[0] and st.best_step >= 0:
+        C.log(log, f"best weights now chosen by {val_keys[0]} (the earlier best, {st.best_val:.4f} at step "
+                   f"{st.best_step} by {st.args.get('best_metric', VAL_KEYS[0])}, does not compare)")
+        st.best_val, st.best_step = float("inf"), -1
+    st.args["best_metric"] = val_keys[0]
     C.log(log, f"flow times: {a.t_sampling}" + (f" (mean {a.t_logit_mean}, std {a.t_logit_std})"
                                                if a.t_sampling != "uniform" else "")
           + ("; data tokens paired with the noise tokens" if a.pair_tokens else ""))
@@ -407,12 +425,14 @@ def main() -> None:
         if st.step % a.val_every == 0 or st.step == st.total:
             entry = {"step": st.step, "wall_s": round(timer.elapsed(), 1), "train": ema}
             if val_lat:
-                entry["val"] = validate(model.dit, model.cond, val_views.cat, val_lat, a.val_shapes, bf16)
+                k_raw, k_ema, k_unc = val_keys
+                entry[k_raw] = validate(model.dit, model.cond, val_views.cat, val_lat, a.val_shapes, bf16,
+                                        paired=a.pair_tokens)
                 averaged = copy.deepcopy(model)
                 averaged.load_state_dict(ema_w.state_dict_for(model))
-                entry["val_ema"], entry["val_ema_uncond"] = validate(averaged.dit, averaged.cond, val_views.cat, val_lat,
-                                                                     a.val_shapes, bf16, uncond=True)
-                best, which = min((entry["val"], model), (entry["val_ema"], averaged), key=lambda x: x[0])
+                entry[k_ema], entry[k_unc] = validate(averaged.dit, averaged.cond, val_views.cat, val_lat,
+                                                      a.val_shapes, bf16, uncond=True, paired=a.pair_tokens)
+                best, which = min((entry[k_raw], model), (entry[k_ema], averaged), key=lambda x: x[0])
                 if best < st.best_val:
                     st.best_val, st.best_step = best, st.step
                     export(which, params, export_dir / "best.pt", a, vx, st, timer, len(rows),
@@ -446,7 +466,7 @@ def init_conditioner(model: Pair, opt: torch.optim.Optimizer, ema_w: T.WeightEMA
 def save(run: Path, model: Pair, opt, st: T.RunState, np_rng, title: str, ema_w: T.WeightEMA) -> None:
     """The run folder: ckpt.pt + optim.pt + curves, and ema.pt (tagged with the same step)."""
     ema_w.save(run / EMA_FILE, st.step)
-    T.save_run(run, model, opt, st, np_rng, title, keys=("train", "val", "val_ema", "val_ema_uncond"))
+    T.save_run(run, model, opt, st, np_rng, title, keys=("train",) + VAL_KEYS + VAL_KEYS_PAIRED)
 
 
 def export(model: Pair, params: dict, path: Path, a, vx: dict, st: T.RunState, timer: T.Timer, shapes: int,
