@@ -328,8 +328,8 @@ def relative_angles_deg(R_pred: torch.Tensor, R_gt: torch.Tensor) -> torch.Tenso
 
 
 def camera_elevations_deg(w2c: torch.Tensor) -> torch.Tensor:
-    """World-from-camera centres' elevation above the canonical XZ plane (Y up), degrees: w2c `[..., 3|4, 4]`
-    (or `[..., 3, 3]` rotation + translation given as the last column) -> `[...]`. A turn about Y keeps it."""
+    """Elevation (degrees) of each camera's centre above the canonical XZ plane (Y up): camera-from-world
+    `[..., 3 or 4, 4]` -> `[...]`. A turn of the world about Y keeps it."""
     R, t = w2c[..., :3, :3], w2c[..., :3, 3]
     c = -(R.transpose(-1, -2) @ t[..., None])[..., 0]
     return torch.rad2deg(torch.asin((c[..., 1] / c.norm(dim=-1).clamp(min=1e-9)).clamp(-1, 1)))
