@@ -67,7 +67,7 @@ INITS = ("random", "inv", "pad", "interp")
 DTYPE_CHOICES = ("auto", "fp32", "bf16", "fp16")
 MAPPINGS = ("linear", "sigmoid", "exp")
 OCTREE_PRESETS = (196, 256, 384)
-MASK_REFINE = ("none", "cameras", "carve")
+MASK_REFINE = ("none", "cameras", "carve", "hull")
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,7 @@ def bench(
     recon_weights: Optional[Path] = typer.Option(None, "--recon-weights", help="VGGT-layout folder; default: shipped rpg-tiny CA-VGGT."),
     recon_kind: Optional[str] = typer.Option(None, "--recon-kind", help="ca-vggt | vggt (default: from the checkpoint config)."),
     align: str = typer.Option("none", "--align", help="none | anchor-icp (the VGGT + ICP baseline)."),
-    mask_refine: Optional[str] = typer.Option(None, "--mask-refine", help="Test-time use of the masks in reconstruct: none | cameras | carve (default: the reconstruction checkpoint's rpg.mask_refine, else none)."),
+    mask_refine: Optional[str] = typer.Option(None, "--mask-refine", help="Test-time use of the masks in reconstruct: none | cameras | carve | hull (default: the reconstruction checkpoint's rpg.mask_refine, else none)."),
     keep_floaters: bool = typer.Option(False, "--keep-floaters", help="Keep small disconnected fragments."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
     dtype: str = typer.Option("auto", "--dtype", help="auto | fp32 | bf16 | fp16: dtype of the networks' weights (norms, softmax, the ODE state and the SDF grid stay fp32). auto: fp16 on CUDA; on a CPU the checkpoint's rpg.cpu_dtype, else bf16 with native bf16 (AMX/AVX512-BF16), else fp32."),

@@ -41,7 +41,7 @@ def reconstruct(
     align: str = typer.Option("none", "--align", help="none | anchor-icp (VGGT + ICP: align the cloud to a generated anchor)."),
     points_from: Optional[str] = typer.Option(None, "--points-from", help="depth (depth × predicted cameras) | point_head (the point map). Default: the reconstruction checkpoint's recommendation (depth for VGGT-1B; rpg-tiny records its own)."),
     conf_drop: float = typer.Option(20.0, "--conf-drop", help="Drop this lowest-confidence percentile of the reconstructed points."),
-    mask_refine: Optional[str] = typer.Option(None, "--mask-refine", help="Test-time use of the masks: none | cameras (refine the cameras to silhouette consistency) | carve (also drop points outside other views' masks). Default: the reconstruction checkpoint's recommendation (rpg.mask_refine; none when absent)."),
+    mask_refine: Optional[str] = typer.Option(None, "--mask-refine", help="Test-time use of the masks: none | cameras (refine the cameras to silhouette consistency) | carve (also drop points outside other views' masks) | hull (cameras solved from the silhouettes alone, points from the visual hull). Default: the reconstruction checkpoint's recommendation (rpg.mask_refine; none when absent)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
     dtype: str = typer.Option("auto", "--dtype", help="auto | fp32 | bf16 | fp16: dtype of the networks' weights (norms, softmax, the ODE state and the SDF grid stay fp32). auto: fp16 on CUDA; on a CPU the checkpoint's rpg.cpu_dtype, else bf16 with native bf16 (AMX/AVX512-BF16), else fp32."),
     fmt: Optional[str] = typer.Option(None, "--format", help="glb | obj | ply | stl (default: from the output suffix)."),

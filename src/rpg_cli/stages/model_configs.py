@@ -123,7 +123,7 @@ class ReconConfigSummary:
     cpu_dtype: str | None = None
     """`rpg.cpu_dtype` of `config.json` (see `ShapeConfigSummary.cpu_dtype`)."""
     mask_refine: str = "none"
-    """`rpg.mask_refine`: the recommended test-time use of the masks (none | cameras | carve)."""
+    """`rpg.mask_refine`: the recommended test-time use of the masks (none | cameras | carve | hull)."""
 
 
 def recon_config(ctx: "StageContext") -> ReconConfigSummary:
@@ -162,8 +162,8 @@ def read_recon_config(folder: str, kind_override: str | None = None) -> ReconCon
 
 def _mask_refine(value: Any, path: Path) -> str:
     v = "none" if value is None else str(value)
-    if v not in ("none", "cameras", "carve"):
-        raise WeightsError(f"{path}: rpg.mask_refine must be none, cameras or carve, got {value!r}")
+    if v not in ("none", "cameras", "carve", "hull"):
+        raise WeightsError(f"{path}: rpg.mask_refine must be none, cameras, carve or hull, got {value!r}")
     return v
 
 

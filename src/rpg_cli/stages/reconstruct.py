@@ -54,6 +54,10 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
     if p.mask_refine not in (None, "none") and not p.gt_points:
         own["mask_refine"] = p.mask_refine
         own["mask_refine_version"] = 1
+        if p.mask_refine == "hull":
+            from rpg_cli.geometry.silhouette_poses import ASSUMED_FOV_DEG, SOLVER_VERSION
+
+            own["hull"] = {"fov_deg": ASSUMED_FOV_DEG, "solver": SOLVER_VERSION}
     if p.gt_points:
         own["gt_points"] = file_digest(p.gt_points)
         own["gt_points_samples"] = 100_000
@@ -148,21 +152,24 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
     refine = params.get("mask_refine", "none")
     if refine != "none":
         K = _crop_principal_points(K, seg, H, W)
-    if params["points_from"] == "depth":
+    refine_meta: dict[str, Any] = {}
+    keep_masks = masks
+    if refine == "hull" and V > 1:  # cameras from the silhouettes, points from the visual hull
+        w2c, K, world, conf_map, keep_masks, refine_meta = _hull_reconstruction(p, seg, masks, w2c)
+    elif params["points_from"] == "depth":
         world = depth_to_world_points(depth, w2c[:, :3].float(), K.float())
         conf_map = depth_conf
     else:
         world = out["world_points"][0].float().cpu()
         conf_map = out["world_points_conf"][0].float().cpu()
-    pts, conf, view, pix = select_points(world, conf_map, masks, drop_percentile=params["conf_drop_percentile"])
+    pts, conf, view, pix = select_points(world, conf_map, keep_masks, drop_percentile=params["conf_drop_percentile"])
     if pts.shape[0] < 16:
         raise InputError(f"{p.images[0]}: the reconstruction kept only {pts.shape[0]} points; check the masks (--masks)")
     pix = pix.long()
-    refine_meta: dict[str, Any] = {}
     w2c_orient = w2c  # the cameras the normals face (the network's, or the refined ones)
-    if p.gt_cameras:
+    if p.gt_cameras and refine != "hull":
         w2c, K = _gt_cameras(p, seg)
-    elif refine != "none" and V > 1:
+    elif refine in ("cameras", "carve") and V > 1:
         from rpg_cli.geometry.silhouette import refine_cameras
 
         attached = params["points_from"] == "depth"
@@ -184,8 +191,11 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
             pts, conf, view, pix = pts[keep], conf[keep], view[keep], pix[keep]
         else:
             refine_meta["carve_skipped"] = True
-    normals_map = point_map_normals(world, w2c_orient.float())
-    nrm = normals_map[view, pix[:, 1], pix[:, 0]]
+    if refine == "hull" and V > 1:  # the hull's point maps end in steps at its edges: normals from neighbours
+        nrm = _view_pca_normals(pts, view, w2c)
+    else:
+        normals_map = point_map_normals(world, w2c_orient.float())
+        nrm = normals_map[view, pix[:, 1], pix[:, 0]]
     col = images.permute(0, 2, 3, 1)[view, pix[:, 1], pix[:, 0]]
     similarity = torch.eye(4, dtype=torch.float64)
     if params["kind"] == "vggt":
@@ -217,6 +227,49 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
         meta={"kind": params["kind"], "points": int(pts.shape[0]), "canonical": "cube", "colors": "images",
               **({"mask_refine": refine_meta} if refine_meta else {})},
     )
+
+
+def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.Tensor):
+    """`--mask-refine hull`: the cameras that make the masks coherent (`solve_orbit_poses`, the network's as
+    one start; with `--gt-cameras`, the dataset's), framed as the `bench` protocol frames objects
+    (`framing_cameras`), and each view's points where its rays enter the visual hull of the other masks
+    (`hull_point_maps`, confidence from the hull's thickness)."""
+    from rpg_cli.geometry.silhouette_poses import (framing_cameras, hull_point_maps, orbit_from_w2c,
+                                                   solve_orbit_poses)
+
+    V, H, W = masks.shape
+    meta: dict[str, Any] = {}
+    if p.gt_cameras:
+        w2c, K = _gt_cameras(p, seg)
+    else:
+        K0, dist = framing_cameras(seg["original_sizes"], seg["recon_boxes"], (H, W))
+        az, el, _ = orbit_from_w2c(w2c_net.double())
+        sol = solve_orbit_poses(masks, K0, dist, starts=torch.stack([az, el], -1)[None])
+        w2c, K = sol.w2c, sol.K
+        meta = {"coherence_start_px": round(float(sol.start_cost), 3), "coherence_px": round(sol.cost, 3)}
+    world, conf, valid = hull_point_maps(masks, w2c, K)
+    meta["hull_pixels"] = round(float(valid.sum()) / max(1, int(masks.sum())), 4)
+    if int(valid.sum()) < 16:
+        raise InputError(f"{p.images[0]}: the silhouettes have no common visual hull (--mask-refine hull); "
+                         "check the masks or use another --mask-refine")
+    return w2c, K, world, conf, valid, meta
+
+
+def _view_pca_normals(pts: torch.Tensor, view: torch.Tensor, w2c: torch.Tensor, k: int = 16) -> torch.Tensor:
+    """Per view, PCA normals of that view's points (k neighbours among them), turned towards its camera."""
+    from rpg_cli.geometry.normals import pca_normals
+
+    out = torch.zeros_like(pts)
+    w2c = w2c.double()
+    for v in range(w2c.shape[0]):
+        sel = view == v
+        if int(sel.sum()) < 3:
+            continue
+        n = pca_normals(pts[sel], k=min(k, int(sel.sum())), orient=None).double()
+        c = -(w2c[v, :3, :3].T @ w2c[v, :3, 3])
+        flip = ((c - pts[sel].double()) * n).sum(-1) < 0
+        out[sel] = torch.where(flip[:, None], -n, n).float()
+    return out
 
 
 def _crop_principal_points(K: torch.Tensor, seg: Artifact, H: int, W: int) -> torch.Tensor:

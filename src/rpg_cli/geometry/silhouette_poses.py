@@ -1,0 +1,461 @@
+"""Cameras from silhouettes alone: a global search for orbit poses that make the masks coherent.
+
+`refine_cameras` (silhouette.py) corrects a camera by a few pixels; it cannot repair a pose that is tens of
+degrees off, which is where CA-VGGT-tiny's cameras are. This module finds the poses from the masks.
+
+Camera model (the one every rpg view set is rendered or shot with, method.md §6): each camera looks at the
+origin of the canonical frame (Y-up), upright (zero roll: its x axis is horizontal), from azimuth `az` about +Y
+(measured from +Z towards +X, as method.md §4's φ) and elevation `el` above the XZ plane, at a distance `dist`;
+intrinsics `K` are given per view (in the masks' pixels) and each view may scale its focal by
+exp(`log_scale`). View 0's azimuth is the gauge (0: the canonical frame's reference camera faces +Z, the centre
+of §4's [−45°, 45°]); the scale's gauge is view 0's focal.
+
+Silhouette coherence (Hernández, Schmitt & Cipolla, "Silhouette coherence for camera calibration under
+circular motion", PAMI 2007): with the right cameras, every pixel of every mask sees the visual hull of the
+other views: the ray through it passes through a point that projects inside every other mask. The cost of a
+pose hypothesis is, over boundary pixels of every mask, the robust distance (pixels) by which the best point of
+the pixel's ray misses the other masks:
+
+    cost = mean_{view j, pixel p ∈ ∂mask_j} ρ( min_{t} Σ_{k≠j} D_k(π_k(c_j + t·ray_j(p))) )
+
+with D_k the outside-distance map of mask k and ρ the Cauchy-like penalty of silhouette.py. It is zero for the
+true poses (up to discretisation), piecewise smooth in the poses, and batched over hypotheses.
+
+`solve_orbit_poses` scores a seeded set of random hypotheses (plus any given starts, e.g. the network's), keeps
+the best, refines them by Adam on the cost and returns the best: deterministic for the same inputs.
+Silhouettes cannot fix the azimuth of the whole set (the gauge) nor see through symmetric shapes (a sphere
+is coherent from anywhere); the result reports the cost, so a caller can keep its own cameras when the
+silhouettes say nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from rpg_cli.checks import check_shape
+from rpg_cli.errors import InputError
+from rpg_cli.geometry.silhouette import outside_distance
+
+SOLVER_VERSION = 1
+"""Bumped when `solve_orbit_poses` or the hull changes what they return (the reconstruct stage's cache key)."""
+
+
+def orbit_w2c(az: torch.Tensor, el: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
+    """Orbit poses -> OpenCV camera-from-world `[..., 4, 4]` in the Y-up canonical frame.
+
+    az, el (radians) and dist broadcast together. Centre c = dist·(cos el·sin az, sin el, cos el·cos az); the
+    camera looks at the origin, x axis = forward × (+Y) (horizontal), y axis down."""
+    az, el, dist = torch.broadcast_tensors(az, el, dist)
+    ca, sa, ce, se = torch.cos(az), torch.sin(az), torch.cos(el), torch.sin(el)
+    fwd = -torch.stack([ce * sa, se, ce * ca], -1)  # unit, towards the origin
+    right = torch.stack([ca, torch.zeros_like(ca), -sa], -1)  # fwd × up / |·|, exact at every elevation
+    down = torch.linalg.cross(fwd, right)
+    R = torch.stack([right, down, fwd], -2)
+    c = -fwd * dist[..., None]
+    w2c = torch.zeros(*az.shape, 4, 4, dtype=az.dtype)
+    w2c[..., :3, :3] = R
+    w2c[..., :3, 3] = -(R @ c[..., None])[..., 0]
+    w2c[..., 3, 3] = 1.0
+    return w2c
+
+
+def orbit_from_w2c(w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Camera-from-world `[..., 4, 4]` (Y-up) -> (az, el, dist) of its centre (the inverse of `orbit_w2c` for
+    cameras that look at the origin)."""
+    R, t = w2c[..., :3, :3], w2c[..., :3, 3:]
+    c = (-R.transpose(-1, -2) @ t)[..., 0]
+    d = c.norm(dim=-1).clamp(min=1e-9)
+    return torch.atan2(c[..., 0], c[..., 2]), torch.asin((c[..., 1] / d).clamp(-1, 1)), d
+
+
+def boundary_pixels(mask: torch.Tensor, count: int) -> torch.Tensor:
+    """`[H, W]` bool -> `[≤count, 2]` (column, row) float pixel centres of the mask's inner boundary (mask
+    pixels with a 4-neighbour outside it), evenly spaced over their raster order."""
+    m = mask.bool()
+    pad = F.pad(m[None, None].float(), (1, 1, 1, 1))[0, 0]
+    inner = (pad[:-2, 1:-1] > 0) & (pad[2:, 1:-1] > 0) & (pad[1:-1, :-2] > 0) & (pad[1:-1, 2:] > 0)
+    rows, cols = (m & ~inner).nonzero(as_tuple=True)
+    if rows.numel() > count:
+        pick = torch.linspace(0, rows.numel() - 1, count).round().long()
+        rows, cols = rows[pick], cols[pick]
+    return torch.stack([cols, rows], -1).to(torch.float64) + 0.5
+
+
+@dataclass(frozen=True)
+class OrbitProblem:
+    """The fixed data of a solve: outside-distance maps, intrinsics, distances, boundary pixels."""
+
+    dist_maps: torch.Tensor  # [V, H, W] float32
+    K: torch.Tensor  # [V, 3, 3] float32
+    dist: torch.Tensor  # [V] float32
+    pixels: torch.Tensor  # [V, P, 2] float32 (padded by repeating)
+    depth_span: float  # rays are sampled over dist ± depth_span
+    samples: int  # points per ray
+    robust_px: float
+
+
+def make_problem(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, pixels: int = 96,
+                 samples: int = 24, depth_span: float = 1.8, robust_px: float = 3.0) -> OrbitProblem:
+    check_shape(masks, "[V, H, W]", "masks")
+    V = masks.shape[0]
+    check_shape(K, f"[{V}, 3, 3]", "K")
+    check_shape(dist, f"[{V}]", "dist")
+    if masks.dtype != torch.bool:
+        raise InputError(f"masks must be a bool tensor, got {masks.dtype}")
+    if V < 2:
+        raise InputError("silhouette poses need at least 2 views")
+    pix = []
+    for v in range(V):
+        b = boundary_pixels(masks[v], pixels)
+        if b.shape[0] == 0:
+            raise InputError(f"view {v}: empty mask")
+        reps = -(-pixels // b.shape[0])
+        pix.append(b.repeat(reps, 1)[:pixels])
+    return OrbitProblem(outside_distance(masks).to(torch.float32), K.to(torch.float32),
+                        dist.to(torch.float32).clamp(min=depth_span + 0.05), torch.stack(pix).float(), depth_span,
+                        samples, robust_px)
+
+
+def _ray_points_miss(prob: OrbitProblem, R, t, fx, fy, cx, cy, X: torch.Tensor) -> torch.Tensor:
+    """World points X `[B, V, P, T, 3]` (from view j = dim 1) -> `[B, V, P, T]` the sum over the other views k
+    of the outside distance (pixels) of X's projection into k."""
+    B, V, P, T, _ = X.shape
+    H, W = prob.dist_maps.shape[-2:]
+    total = X.new_zeros(B, V, P, T)
+    for k in range(V):
+        others = [j for j in range(V) if j != k]
+        Xk = X[:, others].reshape(B, -1, 3)
+        xc = Xk @ R[:, k].transpose(1, 2) + t[:, k, None, :]
+        z = xc[..., 2].clamp(min=1e-3)
+        u = fx[:, k, None] * xc[..., 0] / z + cx[:, k, None]
+        v = fy[:, k, None] * xc[..., 1] / z + cy[:, k, None]
+        uc, vc = u.clamp(0.5, W - 0.5), v.clamp(0.5, H - 0.5)
+        beyond = torch.sqrt((u - uc) ** 2 + (v - vc) ** 2 + 1e-12)
+        grid = torch.stack([uc / W * 2 - 1, vc / H * 2 - 1], -1).reshape(1, -1, 1, 2)
+        d = F.grid_sample(prob.dist_maps[k][None, None], grid, mode="bilinear", padding_mode="border",
+                          align_corners=False).reshape(B, -1) + beyond
+        total[:, others] = total[:, others] + d.reshape(B, V - 1, P, T)
+    return total
+
+
+def coherence_cost(prob: OrbitProblem, az: torch.Tensor, el: torch.Tensor, log_scale: torch.Tensor,
+                   pixels: int | None = None) -> torch.Tensor:
+    """Hypotheses az, el, log_scale `[B, V]` -> cost `[B]` (module doc). `pixels` uses only the first that many
+    boundary pixels of each view (a cheaper score). Each ray is sampled at `prob.samples` depths over
+    dist ± depth_span, then 8 more around its best sample (a finer minimum where a thin part passes)."""
+    B, V = az.shape
+    dt = prob.dist_maps.dtype
+    az, el, log_scale = az.to(dt), el.to(dt), log_scale.to(dt)
+    w2c = orbit_w2c(az, el, prob.dist.expand(B, V))  # [B, V, 4, 4]
+    R, t = w2c[..., :3, :3], w2c[..., :3, 3]
+    s = torch.exp(log_scale)
+    fx, fy = prob.K[:, 0, 0] * s, prob.K[:, 1, 1] * s  # [B, V]
+    cx, cy = prob.K[:, 0, 2].expand(B, V), prob.K[:, 1, 2].expand(B, V)
+    pix = prob.pixels if pixels is None else prob.pixels[:, :pixels]
+    P = pix.shape[1]
+    dcam = torch.stack([(pix[None, :, :, 0] - cx[..., None]) / fx[..., None],
+                        (pix[None, :, :, 1] - cy[..., None]) / fy[..., None],
+                        torch.ones(B, V, P, dtype=dt)], -1)  # [B, V, P, 3]
+    dwld = (dcam @ R).contiguous()  # Rᵀ·d per ray: [B, V, P, 3]
+    cen = -(R.transpose(-1, -2) @ t[..., None])[..., 0]  # [B, V, 3]
+    T = prob.samples
+    step = 2 * prob.depth_span / (T - 1)
+    ts = prob.dist[:, None] + torch.linspace(-prob.depth_span, prob.depth_span, T, dtype=dt)  # [V, T]
+    X = cen[:, :, None, None, :] + dwld[:, :, :, None, :] * ts[None, :, None, :, None]
+    with torch.no_grad():
+        best = _ray_points_miss(prob, R, t, fx, fy, cx, cy, X).argmin(dim=-1)  # [B, V, P]
+    fine = torch.linspace(-step, step, 8, dtype=dt)
+    tf = ts[torch.arange(V)[None, :, None], best] [..., None] + fine  # [B, V, P, 8]
+    Xf = cen[:, :, None, None, :] + dwld[:, :, :, None, :] * tf[..., None]
+    miss = _ray_points_miss(prob, R, t, fx, fy, cx, cy, Xf).min(dim=-1).values  # [B, V, P]
+    r = prob.robust_px
+    return (r * torch.log1p(miss / r)).mean(dim=(1, 2))
+
+
+def hull_points(mask: torch.Tensor, K: torch.Tensor, count: int = 64) -> torch.Tensor:
+    """`[H, W]` mask, `[3, 3]` intrinsics -> `[count, 3]` float32 camera-frame ray directions (z = 1) of the
+    vertices of the convex hull of the mask's pixel squares (repeated to `count`; a hull with more vertices
+    keeps evenly spaced ones). The silhouette cone's tangent planes through any line outside it touch it
+    along these rays."""
+    from scipy.spatial import ConvexHull
+
+    rows, cols = mask.nonzero(as_tuple=True)
+    if rows.numel() == 0:
+        raise InputError("empty mask")
+    corners = torch.cat([torch.stack([cols + dx, rows + dy], -1) for dx in (0, 1) for dy in (0, 1)]).double()
+    corners = torch.unique(corners, dim=0)
+    try:
+        verts = corners[torch.from_numpy(ConvexHull(corners.numpy()).vertices)]
+    except Exception:  # degenerate (a line of pixels): every corner
+        verts = corners
+    if verts.shape[0] > count:
+        verts = verts[torch.linspace(0, verts.shape[0] - 1, count).round().long()]
+    verts = verts.repeat(-(-count // verts.shape[0]), 1)[:count]
+    K = K.double()
+    ray = torch.stack([(verts[:, 0] - K[0, 2]) / K[0, 0], (verts[:, 1] - K[1, 2]) / K[1, 1],
+                       torch.ones(count, dtype=torch.float64)], -1)
+    return ray.float()
+
+
+def tangency_cost(rays: torch.Tensor, dist: torch.Tensor, az: torch.Tensor, el: torch.Tensor,
+                  excluded: float = 0.1) -> torch.Tensor:
+    """Epipolar tangency residual of hypotheses az, el `[B, V]` -> `[B]` (radians, mean over view pairs).
+
+    For cameras j, k the planes through their baseline that touch silhouette cone j must be the ones that
+    touch cone k. Each plane is an angle ψ about the baseline, measured from the plane through the baseline
+    and the origin (which both cameras look at, so the angle is common); the residual is |ψmin_j − ψmin_k| +
+    |ψmax_j − ψmax_k| over the hull rays `rays [V, Q, 3]` (`hull_points`). Exact for perspective cameras, and
+    cheap enough to rank a few hundred thousand hypotheses before `coherence_cost` refines the best. A pair
+    whose epipole falls inside a silhouette (angles spanning more than ±80°) cannot be scored and counts
+    `excluded` (about a random pair's residual), so that the search does not seek such pairs out."""
+    B, V = az.shape
+    w2c = orbit_w2c(az, el, dist.to(az.dtype).expand(B, V))
+    R = w2c[..., :3, :3]
+    cen = -(R.transpose(-1, -2) @ w2c[..., :3, 3:])[..., 0]  # [B, V, 3]
+    rays = rays.to(az.dtype)
+    cost = az.new_zeros(B)
+    pairs = 0
+    lim = math.tan(math.radians(80.0))
+    for j in range(V):
+        for k in range(j + 1, V):
+            base = F.normalize(cen[:, k] - cen[:, j], dim=-1)
+            to0 = -cen[:, j]
+            u1 = F.normalize(to0 - (to0 * base).sum(-1, keepdim=True) * base, dim=-1)
+            u2 = torch.linalg.cross(base, u1)
+            lo, hi, ok = [], [], torch.ones(B, dtype=torch.bool)
+            for v in (j, k):
+                # (Rᵀ ray)·u = ray·(R u): one small matrix product per view instead of rotating every ray
+                x = (R[:, v] @ u1[..., None])[..., 0] @ rays[v].T  # [B, Q]
+                y = (R[:, v] @ u2[..., None])[..., 0] @ rays[v].T
+                ratio = y / x.clamp(min=1e-6)  # tan ψ, monotonic in ψ on the front half
+                ok &= (x.amin(-1) > 0) & (ratio.abs().amax(-1) < lim)
+                lo.append(torch.atan(ratio.amin(-1)))
+                hi.append(torch.atan(ratio.amax(-1)))
+            r = (lo[0] - lo[1]).abs() + (hi[0] - hi[1]).abs()
+            cost = cost + torch.where(ok, r, torch.full_like(r, excluded))
+            pairs += 1
+    return cost / pairs
+
+
+def elevation_prior_nll(el: torch.Tensor) -> torch.Tensor:
+    """−log p(el) (up to a constant) of the elevation prior: camera centres area-uniform on the sphere with
+    three quarters of them above the horizon (the `bench` protocol's remap, which is also how objects are
+    photographed): p ∝ cos(el)·(½ below, 3/2 above), the step smoothed over ±3°."""
+    above = torch.sigmoid(el / math.radians(3.0))
+    return -torch.log(torch.cos(el).clamp(min=1e-3)) - torch.log(0.5 + above)
+
+
+def sample_elevations(n: int, v: int, generator: torch.Generator) -> torch.Tensor:
+    """`[n, v]` elevations (radians) drawn from the prior of `elevation_prior_nll` (exactly its unsmoothed
+    form: u ~ U[0, 1), remapped as the `bench` protocol, el = arccos(1 − 2u) − π/2)."""
+    u = torch.rand(n, v, generator=generator, dtype=torch.float64)
+    u = torch.where(u < 0.25, 2 * u, 2 / 3 * u + 1 / 3)
+    return torch.arccos(1 - 2 * u) - math.pi / 2
+
+
+@dataclass(frozen=True)
+class OrbitSolution:
+    az: torch.Tensor  # [V] radians (az[0] = the gauge)
+    el: torch.Tensor  # [V]
+    log_scale: torch.Tensor  # [V] (0 for view 0)
+    w2c: torch.Tensor  # [V, 4, 4] float64
+    K: torch.Tensor  # [V, 3, 3] float64, focal scaled
+    cost: float  # coherence cost (robust pixels) of the solution, with the prior's term
+    start_cost: float | None  # the same for the first given start (e.g. the network's cameras), if any
+
+
+def solve_orbit_poses(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, starts: torch.Tensor | None = None,
+                      az0: float = 0.0, hypotheses: int = 32768, tangent_keep: int = 128, tangent_steps: int = 60,
+                      keep: int = 8, steps: int = 30, prior: float = 0.05, scale_prior: float = 1.0,
+                      seed: int = 0, lr_deg: float = 2.0) -> OrbitSolution:
+    """Search the orbit poses of V views from their masks (module doc).
+
+    Stages: `hypotheses` random (az, el) sets are ranked by `tangency_cost` (+ the prior); the best
+    `tangent_keep` (and every given start) are refined by `tangent_steps` Adam steps on it; the best `keep` of
+    those by `coherence_cost` are refined by `steps` Adam steps on that (with each view's focal scale free,
+    view 0's fixed) and the best is returned.
+
+    Args:
+        masks `[V, H, W]` bool; K `[V, 3, 3]` intrinsics in mask pixels; dist `[V]` camera distances.
+        starts `[S, V, 2]` optional (az, el) hypotheses (e.g. the network's cameras), shifted so that view 0's
+            az is the gauge; they go through every stage.
+        az0: view 0's azimuth (the gauge). prior: weight of the elevation prior (`elevation_prior_nll`, mean
+            over views; the random elevations are drawn from it too): where the silhouettes are coherent
+            from several configurations it prefers cameras above the horizon. scale_prior: weight of the
+            squared log focal scales (pixels per unit²). seed: the random hypotheses' generator seed.
+        lr_deg: Adam's step in degrees (and in log scale × 1/57).
+    """
+    prob = make_problem(masks, K, dist)
+    V = masks.shape[0]
+    dt = torch.float32
+    g = torch.Generator().manual_seed(int(seed))
+    az = torch.rand(hypotheses, V, generator=g, dtype=torch.float64).to(dt) * (2 * math.pi)
+    el = sample_elevations(hypotheses, V, g).to(dt)
+    n_starts = 0
+    if starts is not None:
+        check_shape(starts, f"[S, {V}, 2]", "starts")
+        st = starts.to(dt)
+        n_starts = st.shape[0]
+        az = torch.cat([st[..., 0] - st[:, :1, 0], az])
+        el = torch.cat([st[..., 1], el])
+    az[:, 0] = 0.0  # view 0 is the gauge (az0 is added at the end)
+    free = torch.ones(V, dtype=dt)
+    free[0] = 0.0
+    rays = torch.stack([hull_points(masks[v], prob.K[v]) for v in range(V)])
+    px = float(prob.K[:, 0, 0].mean())  # radians of tangency -> pixels, about
+
+    def tangent(a, e):
+        return tangency_cost(rays, prob.dist, a * free, e) * px + prior * elevation_prior_nll(e).mean(-1)
+
+    def coherent(a, e, lsc, pixels=None):
+        return (coherence_cost(prob, a * free, e, lsc * free, pixels=pixels)
+                + prior * elevation_prior_nll(e).mean(-1) + scale_prior * (lsc * free).pow(2).mean(-1) * px)
+
+    def best_of(score, k):
+        order = torch.argsort(score, stable=True)
+        if n_starts:
+            order = torch.cat([torch.arange(n_starts), order[order >= n_starts]])
+        return order[:k + n_starts]
+
+    def adam(params, objective, n):
+        ps = [x.clone().requires_grad_(True) for x in params]
+        opt = torch.optim.Adam(ps, lr=math.radians(lr_deg))
+        for _ in range(n):
+            opt.zero_grad()
+            objective(*ps).sum().backward()
+            opt.step()
+        return [x.detach() for x in ps]
+
+    with torch.no_grad():
+        score = torch.cat([tangent(az[i:i + 8192], el[i:i + 8192]) for i in range(0, az.shape[0], 8192)])
+        start_cost = float(coherent(az[:1], el[:1], torch.zeros_like(az[:1]))) if n_starts else None
+    pick = best_of(score, tangent_keep)
+    az, el = adam([az[pick], el[pick]], tangent, tangent_steps)
+    ls = torch.zeros_like(az)
+    with torch.no_grad():
+        score = tangent(az, el)
+    n_starts = min(n_starts, 1)  # the first start (kept at index 0) goes on
+    pick = best_of(score, keep)
+    az, el, ls = adam([az[pick], el[pick], ls[pick]], coherent, steps)
+    with torch.no_grad():
+        final = coherent(az, el, ls)
+        best = int(torch.argmin(final))
+        a_b = torch.remainder(az[best] * free + az0 + math.pi, 2 * math.pi) - math.pi
+        e_b, l_b = el[best], ls[best] * free
+        w2c = orbit_w2c(a_b.double(), e_b.double(), prob.dist.double())
+        K2 = prob.K.double().clone()
+        K2[:, 0, 0] *= torch.exp(l_b.double())
+        K2[:, 1, 1] *= torch.exp(l_b.double())
+    return OrbitSolution(a_b.double(), e_b.double(), l_b.double(), w2c, K2, float(final[best]), start_cost)
+
+
+def hull_depth_interval(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, samples: int = 160,
+                        depth_span: float = 1.8, margin_px: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each mask pixel's ray passes through the visual hull of the other views' masks.
+
+    masks `[V, H, W]` bool, w2c `[V, 4, 4]`, K `[V, 3, 3]` (mask pixels) -> (z_in, z_out) `[V, H, W]` float32:
+    the camera depths (z, OpenCV) of the first and last of `samples` points along the ray, over the camera
+    distance ± `depth_span`, that project within `margin_px` of every other mask; NaN outside the mask or
+    where the ray misses the hull. Every surface point the view sees lies in [z_in, z_out]."""
+    check_shape(masks, "[V, H, W]", "masks")
+    V, H, W = masks.shape
+    check_shape(w2c, f"[{V}, 4, 4]", "w2c")
+    check_shape(K, f"[{V}, 3, 3]", "K")
+    w2c = w2c.double()
+    K = K.double()
+    dmap = outside_distance(masks)
+    R, t = w2c[:, :3, :3], w2c[:, :3, 3]
+    cen = -(R.transpose(1, 2) @ t[..., None])[..., 0]
+    dist = cen.norm(dim=-1)
+    z_in = torch.full((V, H, W), float("nan"))
+    z_out = torch.full((V, H, W), float("nan"))
+    for j in range(V):
+        rows, cols = masks[j].nonzero(as_tuple=True)
+        if rows.numel() == 0:
+            continue
+        dcam = torch.stack([(cols + 0.5 - K[j, 0, 2]) / K[j, 0, 0], (rows + 0.5 - K[j, 1, 2]) / K[j, 1, 1],
+                            torch.ones(rows.numel(), dtype=torch.float64)], -1)
+        dwld = dcam @ R[j]
+        zs = (dist[j] + torch.linspace(-depth_span, depth_span, samples, dtype=torch.float64)).clamp(min=1e-3)
+        X = cen[j] + dwld[:, None, :] * zs[None, :, None]  # [N, T, 3]
+        inside = torch.ones(X.shape[:2], dtype=torch.bool)
+        for k in range(V):
+            if k == j:
+                continue
+            xc = X @ R[k].T + t[k]
+            z = xc[..., 2]
+            u = (K[k, 0, 0] * xc[..., 0] / z.clamp(min=1e-6) + K[k, 0, 2]).float()
+            v = (K[k, 1, 1] * xc[..., 1] / z.clamp(min=1e-6) + K[k, 1, 2]).float()
+            ci, ri = u.floor().long(), v.floor().long()
+            ok = (z > 1e-3) & (ci >= 0) & (ci < W) & (ri >= 0) & (ri < H)
+            d = dmap[k][ri.clamp(0, H - 1), ci.clamp(0, W - 1)]
+            inside &= ok & (d <= margin_px)
+        hit = inside.any(-1)
+        first = torch.where(hit, inside.float().argmax(-1), torch.zeros_like(rows))
+        last = torch.where(hit, samples - 1 - inside.flip(-1).float().argmax(-1), torch.zeros_like(rows))
+        zi = torch.where(hit, zs[first], torch.full_like(zs[first], float("nan")))
+        zo = torch.where(hit, zs[last], torch.full_like(zs[last], float("nan")))
+        z_in[j, rows, cols] = zi.float()
+        z_out[j, rows, cols] = zo.float()
+    return z_in, z_out
+
+
+ASSUMED_FOV_DEG = 48.0
+"""The field of view assumed for every view when nothing says otherwise: the median of the `bench` protocol's
+(FOV in [10°, 70°] with 1/r² uniform), with which real objects are rendered."""
+
+
+def framing_cameras(original_sizes, boxes, size: tuple[int, int], fov_deg: float = ASSUMED_FOV_DEG
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Intrinsics in the cut images and camera distances of views framed as the `bench` protocol frames
+    them: the bounding sphere of the canonical cube (radius √3) exactly fills the original image's width.
+
+    original_sizes `[V, 2]` (height, width) of the files; boxes `[V, 4]` the crop boxes (file pixels) that
+    cut each into the `size` = (H, W) input -> (K `[V, 3, 3]`, dist `[V]`) float64: focal (W₀/2)/tan(fov/2)
+    with the principal point at the file's centre, mapped through the box; dist = √3 / sin(fov/2)."""
+    from rpg_cli.geometry.crop import box_affine
+
+    H, W = (int(x) for x in size)
+    half = math.radians(fov_deg) / 2
+    Ks = []
+    for (h0, w0), box in zip(np.asarray(original_sizes, np.float64), np.asarray(boxes, np.float64)):
+        f0 = (w0 / 2) / math.tan(half)
+        K0 = torch.tensor([[f0, 0.0, w0 / 2], [0.0, f0, h0 / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
+        Ks.append(box_affine(box, W, H) @ K0)
+    dist = torch.full((len(Ks),), math.sqrt(3.0) / math.sin(half), dtype=torch.float64)
+    return torch.stack(Ks), dist
+
+
+def hull_point_maps(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, thickness_scale: float = 0.1
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The visual hull's surface as each view sees it: masks `[V, H, W]`, cameras -> (world points
+    `[V, H, W, 3]` float32, confidence `[V, H, W]` float32, valid `[V, H, W]` bool).
+
+    A pixel's point is where its ray enters the hull of the other views' masks (`hull_depth_interval`); the
+    surface it sees lies between there and where the ray leaves, so the point is off by at most that
+    thickness: confidence = 1 / (1 + thickness / `thickness_scale`) (1 on a silhouette's rim, where the ray
+    grazes the object). Invalid pixels (outside the mask, or the ray misses the hull) hold zeros."""
+    z_in, z_out = hull_depth_interval(masks, w2c, K)
+    V, H, W = masks.shape
+    w2c = w2c.double()
+    K = K.double()
+    R, t = w2c[:, :3, :3], w2c[:, :3, 3]
+    cen = -(R.transpose(1, 2) @ t[..., None])[..., 0]
+    rows, cols = torch.meshgrid(torch.arange(H, dtype=torch.float64) + 0.5, torch.arange(W, dtype=torch.float64) + 0.5,
+                                indexing="ij")
+    dcam = torch.stack([(cols[None] - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None],
+                        (rows[None] - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None],
+                        torch.ones(V, H, W, dtype=torch.float64)], -1)
+    dwld = torch.einsum("vji,vhwj->vhwi", R, dcam)
+    valid = torch.isfinite(z_in) & masks
+    z = torch.nan_to_num(z_in.double(), nan=0.0)
+    pts = cen[:, None, None, :] + dwld * z[..., None]
+    pts = torch.where(valid[..., None], pts, torch.zeros_like(pts))
+    thick = torch.nan_to_num((z_out - z_in).double(), nan=0.0).clamp(min=0.0)
+    conf = torch.where(valid, 1.0 / (1.0 + thick / thickness_scale), torch.zeros_like(thick))
+    return pts.float(), conf.float(), valid

@@ -1,0 +1,184 @@
+"""Cameras from silhouettes alone (rpg_cli.geometry.silhouette_poses), on an exact scene: an asymmetric union of
+three boxes seen by four orbit cameras; masks and depths from ray-box intersections."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from rpg_cli.errors import InputError
+from rpg_cli.geometry.silhouette_poses import (
+    coherence_cost,
+    elevation_prior_nll,
+    framing_cameras,
+    hull_depth_interval,
+    hull_point_maps,
+    hull_points,
+    make_problem,
+    orbit_from_w2c,
+    orbit_w2c,
+    sample_elevations,
+    solve_orbit_poses,
+    tangency_cost,
+)
+
+SIZE = 64
+HALF_FOV = math.radians(24.0)
+DIST = math.sqrt(3) / math.sin(HALF_FOV)
+F = (SIZE / 2) / math.tan(HALF_FOV)
+BOXES = torch.tensor([[[-0.8, -0.5, -0.4], [0.8, -0.1, 0.4]],  # a slab
+                      [[0.3, -0.1, -0.4], [0.7, 0.7, 0.0]],  # a tower on one corner
+                      [[-0.8, -0.1, 0.1], [-0.5, 0.3, 0.4]]], dtype=torch.float64)  # a block on the other
+AZ = torch.tensor([0.0, 100.0, -130.0, 160.0], dtype=torch.float64).deg2rad()
+EL = torch.tensor([15.0, 40.0, 50.0, 25.0], dtype=torch.float64).deg2rad()
+
+
+def intrinsics(v: int) -> torch.Tensor:
+    return torch.tensor([[F, 0, SIZE / 2], [0, F, SIZE / 2], [0, 0, 1]], dtype=torch.float64).repeat(v, 1, 1)
+
+
+def render(w2c: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """-> masks [V, H, W] bool, depth (camera z of the first hit) [V, H, W] (inf where missed)."""
+    V = w2c.shape[0]
+    vv, uu = torch.meshgrid(torch.arange(SIZE, dtype=torch.float64) + 0.5,
+                            torch.arange(SIZE, dtype=torch.float64) + 0.5, indexing="ij")
+    masks, depths = [], []
+    for v in range(V):
+        R, t = w2c[v, :3, :3], w2c[v, :3, 3]
+        c = -R.T @ t
+        d = torch.stack([(uu - K[v, 0, 2]) / K[v, 0, 0], (vv - K[v, 1, 2]) / K[v, 1, 1], torch.ones_like(uu)], -1) @ R
+        best = torch.full((SIZE, SIZE), math.inf, dtype=torch.float64)
+        for lo, hi in BOXES:
+            with torch.no_grad():
+                t1, t2 = (lo - c) / d, (hi - c) / d
+                tn = torch.minimum(t1, t2).amax(-1)
+                tf = torch.maximum(t1, t2).amin(-1)
+            hit = (tn < tf) & (tf > 0)
+            best = torch.where(hit & (tn < best), tn, best)
+        masks.append(torch.isfinite(best))
+        depths.append(best)  # d has camera z = 1, so the ray parameter is the depth
+    return torch.stack(masks), torch.stack(depths)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    w2c = orbit_w2c(AZ, EL, torch.full((4,), DIST, dtype=torch.float64))
+    K = intrinsics(4)
+    masks, depth = render(w2c, K)
+    return w2c, K, masks, depth
+
+
+def rel_rot_err_deg(a: torch.Tensor, b: torch.Tensor) -> float:
+    errs = []
+    for i in range(a.shape[0]):
+        for j in range(i + 1, a.shape[0]):
+            r = (a[i, :3, :3] @ a[j, :3, :3].T) @ (b[i, :3, :3] @ b[j, :3, :3].T).T
+            errs.append(math.degrees(math.acos(max(-1.0, min(1.0, (float(r.trace()) - 1) / 2)))))
+    return max(errs)
+
+
+def test_orbit_cameras_look_at_the_origin_upright_and_round_trip():
+    az = torch.tensor([0.0, 1.0, -2.5, 3.0], dtype=torch.float64)
+    el = torch.tensor([0.0, 0.4, -0.7, 1.4], dtype=torch.float64)
+    d = torch.tensor([2.0, 3.0, 4.0, 5.0], dtype=torch.float64)
+    w2c = orbit_w2c(az, el, d)
+    R, t = w2c[:, :3, :3], w2c[:, :3, 3]
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(4, 3, 3), atol=1e-12)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(4, dtype=torch.float64))
+    origin_cam = t  # the origin in camera coordinates: straight ahead at the distance
+    assert torch.allclose(origin_cam, torch.stack([torch.zeros(4), torch.zeros(4), d], -1).double(), atol=1e-12)
+    assert torch.allclose(R[:, 0, 1], torch.zeros(4, dtype=torch.float64), atol=1e-12)  # x axis horizontal
+    assert bool((R[:, 1, 1] < 0).all())  # image down = world down (upright)
+    # azimuth 0 looks from +Z, azimuth 90° from +X (method.md §4's φ)
+    c = -(R.transpose(1, 2) @ t[..., None])[..., 0]
+    assert torch.allclose(c[0], torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64), atol=1e-12)
+    a2, e2, d2 = orbit_from_w2c(w2c)
+    assert torch.allclose(a2, az, atol=1e-9) and torch.allclose(e2, el, atol=1e-9) and torch.allclose(d2, d)
+
+
+def test_framing_cameras_fit_the_cubes_bounding_sphere_to_the_width():
+    K, dist = framing_cameras([[512, 512], [300, 400]], [[0, 0, 512, 512], [100, 50, 300, 250]], (112, 112),
+                              fov_deg=40.0)
+    half = math.radians(20.0)
+    assert torch.allclose(dist, torch.full((2,), math.sqrt(3) / math.sin(half), dtype=torch.float64))
+    assert K[0, 0, 0].item() == pytest.approx(112 / 2 / math.tan(half))  # the whole file, resized to 112
+    assert K[0, 0, 2].item() == pytest.approx(56.0)
+    # the second: a 200-pixel box of a 400 × 300 file, whose centre (200, 150) lands at (56, 56) of the cut
+    assert K[1, 0, 0].item() == pytest.approx(200 / math.tan(half) * 112 / 200)
+    assert (K[1, 0, 2].item(), K[1, 1, 2].item()) == pytest.approx((56.0, 56.0))
+
+
+def test_elevation_prior_prefers_views_from_above_and_its_samples_follow_it():
+    el = torch.tensor([-0.5, 0.5]).double()
+    nll = elevation_prior_nll(el)
+    assert float(nll[1]) < float(nll[0]) - 1.0  # 3 : 1 above the horizon
+    s = sample_elevations(20000, 1, torch.Generator().manual_seed(0))
+    assert float((s > 0).double().mean()) == pytest.approx(0.75, abs=0.02)
+    assert float(s.abs().max()) <= math.pi / 2
+
+
+def test_true_cameras_are_coherent_and_wrong_ones_are_not(scene):
+    w2c, K, masks, _ = scene
+    rays = torch.stack([hull_points(masks[v], K[v]) for v in range(4)])
+    dist = torch.full((4,), DIST)
+    az = torch.stack([AZ, AZ + torch.tensor([0, 0.35, 0, 0]).double(), AZ + torch.tensor([0, 0, -0.5, 0.3]).double()])
+    el = torch.stack([EL, EL, EL + torch.tensor([0, 0.2, 0, 0]).double()])
+    tang = tangency_cost(rays, dist, az.float(), el.float())
+    assert float(tang[0]) < 0.03  # radians (about a pixel at this focal): the pixel discretisation only
+    assert bool((tang[1:] > 2 * tang[0]).all())  # one view 20° off moves half the pairs
+    prob = make_problem(masks, K, dist.double())
+    coh = coherence_cost(prob, az, el, torch.zeros(3, 4))
+    assert float(coh[0]) < 0.3  # pixels
+    assert bool((coh[1:] > 4 * coh[0]).all())
+
+
+def test_solver_recovers_the_cameras_from_the_masks_alone(scene):
+    w2c, K, masks, _ = scene
+    dist = torch.full((4,), DIST, dtype=torch.float64)
+    # a start far off (as a poor network's): the solution must not stay there
+    start = torch.stack([torch.zeros(4), torch.full((4,), 0.3)], -1)[None].double()
+    sol = solve_orbit_poses(masks, K, dist, starts=start, az0=float(AZ[0]))
+    assert sol.start_cost is not None and sol.cost < sol.start_cost
+    # 64-pixel masks fix the poses to a few degrees (their pixels let nearby cameras be as coherent)
+    assert rel_rot_err_deg(sol.w2c, w2c) < 10.0
+    assert float((sol.el - EL).abs().max()) < math.radians(6.0)
+    assert float(sol.az[0]) == pytest.approx(float(AZ[0]))  # the gauge
+    again = solve_orbit_poses(masks, K, dist, starts=start, az0=float(AZ[0]))
+    assert torch.equal(again.w2c, sol.w2c)  # deterministic
+
+
+def test_hull_contains_the_surface_and_its_points_are_near_it(scene):
+    w2c, K, masks, depth = scene
+    z_in, z_out = hull_depth_interval(masks, w2c, K, samples=200)
+    valid = torch.isfinite(z_in)
+    assert float(valid.sum()) > 0.97 * float(masks.sum())  # every mask pixel's ray meets the hull
+    assert bool((~valid | masks).all())
+    step = 3.6 / 199
+    true = depth[valid].float()
+    assert bool((z_in[valid] <= true + step + 1e-4).all())  # the surface lies inside the hull
+    assert bool((z_out[valid] >= true - step - 1e-4).all())
+    pts, conf, ok = hull_point_maps(masks, w2c, K)
+    assert torch.equal(ok, valid)
+    err = (z_in[valid] - true).abs()
+    assert float(err.median()) < 0.2  # four views carve the boxes to a tenth of their size
+    # confidence tracks the error: the most confident half is closer than the least confident half
+    c = conf[valid]
+    hi, lo = err[c >= c.median()], err[c < c.median()]
+    assert float(hi.mean()) < float(lo.mean())
+    assert bool((conf[~valid] == 0).all()) and bool((pts[~valid] == 0).all())
+
+
+def test_bad_input_is_named():
+    m = torch.zeros(2, 8, 8, dtype=torch.bool)
+    m[:, 2:5, 2:5] = True
+    K = intrinsics(2)
+    with pytest.raises(InputError, match="at least 2 views"):
+        make_problem(m[:1], K[:1], torch.ones(1))
+    with pytest.raises(InputError, match="bool"):
+        make_problem(m.float(), K, torch.ones(2))
+    empty = m.clone()
+    empty[1] = False
+    with pytest.raises(InputError, match="view 1: empty mask"):
+        make_problem(empty, K, torch.ones(2))
