@@ -3,11 +3,13 @@ what is recomputed when, `--until`, and identical bytes across cold runs."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from rpg_cli.cli.app import app
@@ -230,7 +232,38 @@ def test_mask_refinement_is_a_reconstruct_parameter(base, tmp_path):
     again = run_pipeline(replace(base, points_from="depth", mask_refine="carve"), tmp_path / "w2", until="reconstruct")
     assert np.array_equal(np.asarray(again.artifacts["reconstruct"]["points"]), np.asarray(c["points"]))
     with pytest.raises(InputError, match="--mask-refine"):
-        replace(base, mask_refine="hull").validate()
+        replace(base, mask_refine="sculpt").validate()
+
+
+def test_hull_mode_solves_the_cameras_from_the_masks_and_takes_the_hulls_points(base, tmp_path):
+    """`--mask-refine hull`: cameras from silhouette coherence (upright orbit cameras looking at the origin,
+    view 0's azimuth in [-45°, 45°]), every point on the visual hull (inside every other view's mask),
+    confidence in (0, 1], deterministic and cached like any reconstruct parameter."""
+    from rpg_cli.geometry.silhouette import silhouette_keep
+    from rpg_cli.geometry.silhouette_poses import orbit_from_w2c
+
+    wd = tmp_path / "w"
+    res = run_pipeline(replace(base, mask_refine="hull"), wd, until="reconstruct")
+    art = res.artifacts["reconstruct"]
+    meta = art.header["meta"]["mask_refine"]
+    assert meta["coherence_px"] <= meta["coherence_start_px"]  # the network's cameras were one start
+    assert -45.0 < meta["yaw_deg"] <= 45.0
+    w2c = torch.from_numpy(np.asarray(art["w2c"]))
+    az, el, dist = orbit_from_w2c(w2c)
+    assert abs(math.degrees(float(az[0]))) <= 45.0 + 1e-6
+    assert torch.allclose(w2c[:, 0, 1], torch.zeros(len(VIEWS), dtype=w2c.dtype), atol=1e-9)  # upright
+    origin = w2c[:, :3, 3]  # the origin straight ahead of every camera
+    assert torch.allclose(origin[:, :2], torch.zeros(len(VIEWS), 2, dtype=w2c.dtype), atol=1e-6)
+    pts = torch.from_numpy(np.asarray(art["points"]))
+    conf = np.asarray(art["conf"])
+    assert len(pts) > 100 and bool((conf > 0).all() and (conf <= 1).all())
+    masks = torch.from_numpy(np.asarray(res.artifacts["segment"]["recon_masks"], bool))
+    keep = silhouette_keep(pts, torch.from_numpy(np.asarray(art["view_index"])), masks, w2c,
+                           torch.from_numpy(np.asarray(art["intrinsics"])), margin_px=2.5)
+    assert float(keep.float().mean()) > 0.99
+    again = run_pipeline(replace(base, mask_refine="hull"), tmp_path / "w2", until="reconstruct")
+    assert np.array_equal(np.asarray(again.artifacts["reconstruct"]["points"]), np.asarray(art["points"]))
+    assert computed(run_pipeline(replace(base, mask_refine="hull"), wd, until="reconstruct")) == []
 
 
 def test_mask_refinement_default_follows_the_recon_checkpoint(base, random_models, tmp_path):
@@ -251,7 +284,7 @@ def test_mask_refinement_default_follows_the_recon_checkpoint(base, random_model
     assert by_default.params.mask_refine == "carve"
     assert computed(run_pipeline(replace(base, recon_weights=str(rec), mask_refine="carve"), wd, until="reconstruct")) == []
     assert run_pipeline(base, tmp_path / "w2", until="reconstruct").params.mask_refine == "none"
-    cfg["rpg"]["mask_refine"] = "hull"
+    cfg["rpg"]["mask_refine"] = "sculpt"
     (rec / "config.json").write_text(json.dumps(cfg))
     read_recon_config.cache_clear()
     with pytest.raises(RpgError, match="mask_refine"):

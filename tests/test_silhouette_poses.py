@@ -10,6 +10,7 @@ import torch
 
 from rpg_cli.errors import InputError
 from rpg_cli.geometry.silhouette_poses import (
+    axis_aligning_yaw,
     coherence_cost,
     elevation_prior_nll,
     framing_cameras,
@@ -22,6 +23,7 @@ from rpg_cli.geometry.silhouette_poses import (
     sample_elevations,
     solve_orbit_poses,
     tangency_cost,
+    turn_about_y,
 )
 
 SIZE = 64
@@ -151,14 +153,13 @@ def test_solver_recovers_the_cameras_from_the_masks_alone(scene):
 
 def test_hull_contains_the_surface_and_its_points_are_near_it(scene):
     w2c, K, masks, depth = scene
-    z_in, z_out = hull_depth_interval(masks, w2c, K, samples=200)
+    z_in, z_out = hull_depth_interval(masks, w2c, K)
     valid = torch.isfinite(z_in)
     assert float(valid.sum()) > 0.97 * float(masks.sum())  # every mask pixel's ray meets the hull
     assert bool((~valid | masks).all())
-    step = 3.6 / 199
     true = depth[valid].float()
-    assert bool((z_in[valid] <= true + step + 1e-4).all())  # the surface lies inside the hull
-    assert bool((z_out[valid] >= true - step - 1e-4).all())
+    assert bool((z_in[valid] <= true + 3e-3).all())  # the surface lies inside the hull (bisected to 1e-3)
+    assert bool((z_out[valid] >= true - 3e-3).all())
     pts, conf, ok = hull_point_maps(masks, w2c, K)
     assert torch.equal(ok, valid)
     err = (z_in[valid] - true).abs()
@@ -182,3 +183,18 @@ def test_bad_input_is_named():
     empty[1] = False
     with pytest.raises(InputError, match="view 1: empty mask"):
         make_problem(empty, K, torch.ones(2))
+
+
+def test_axis_aligning_yaw_squares_a_turned_box_and_keeps_the_quarter_turn_range():
+    g = torch.Generator().manual_seed(0)
+    box = (torch.rand(4000, 3, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor([0.9, 0.5, 0.4]).double()
+    for deg in (0.0, 17.0, -38.0, 44.0):
+        turned = box @ turn_about_y(math.radians(deg)).T
+        theta = axis_aligning_yaw(turned)
+        assert -math.pi / 4 < theta <= math.pi / 4
+        back = turned @ turn_about_y(theta).T
+        # squared again: the footprint's bounding rectangle is the box's own (up to the quarter turn)
+        ext = sorted([float(back[:, 0].amax() - back[:, 0].amin()), float(back[:, 2].amax() - back[:, 2].amin())])
+        assert ext == pytest.approx([0.8, 1.8], abs=0.03)
+    z_turned = turn_about_y(math.pi / 2) @ torch.tensor([0.0, 0.0, 1.0]).double()
+    assert torch.allclose(z_turned, torch.tensor([1.0, 0.0, 0.0]).double(), atol=1e-12)  # +Z towards +X (§4's φ)

@@ -354,14 +354,17 @@ def solve_orbit_poses(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, 
     return OrbitSolution(a_b.double(), e_b.double(), l_b.double(), w2c, K2, float(final[best]), start_cost)
 
 
-def hull_depth_interval(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, samples: int = 160,
-                        depth_span: float = 1.8, margin_px: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+def hull_depth_interval(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, samples: int = 64,
+                        bisections: int = 6, depth_span: float = 1.8, margin_px: float = 1.0
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """Where each mask pixel's ray passes through the visual hull of the other views' masks.
 
     masks `[V, H, W]` bool, w2c `[V, 4, 4]`, K `[V, 3, 3]` (mask pixels) -> (z_in, z_out) `[V, H, W]` float32:
-    the camera depths (z, OpenCV) of the first and last of `samples` points along the ray, over the camera
-    distance ± `depth_span`, that project within `margin_px` of every other mask; NaN outside the mask or
-    where the ray misses the hull. Every surface point the view sees lies in [z_in, z_out]."""
+    the camera depths (z, OpenCV) where the ray enters and leaves the set of points that project within
+    `margin_px` of every other mask: the first and last of `samples` points over the camera distance ±
+    `depth_span` that do, each then refined by `bisections` halvings of the step before (after) it; NaN
+    outside the mask or where the ray misses the hull. Every surface point the view sees lies in
+    [z_in, z_out]."""
     check_shape(masks, "[V, H, W]", "masks")
     V, H, W = masks.shape
     check_shape(w2c, f"[{V}, 4, 4]", "w2c")
@@ -381,27 +384,39 @@ def hull_depth_interval(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor,
         dcam = torch.stack([(cols + 0.5 - K[j, 0, 2]) / K[j, 0, 0], (rows + 0.5 - K[j, 1, 2]) / K[j, 1, 1],
                             torch.ones(rows.numel(), dtype=torch.float64)], -1)
         dwld = dcam @ R[j]
+
+        def inside(z: torch.Tensor) -> torch.Tensor:  # z [N, T] -> [N, T] bool
+            X = cen[j] + dwld[:, None, :] * z[..., None]
+            ok = torch.ones(z.shape, dtype=torch.bool)
+            for k in range(V):
+                if k == j:
+                    continue
+                xc = X @ R[k].T + t[k]
+                zk = xc[..., 2]
+                u = K[k, 0, 0] * xc[..., 0] / zk.clamp(min=1e-6) + K[k, 0, 2]
+                v = K[k, 1, 1] * xc[..., 1] / zk.clamp(min=1e-6) + K[k, 1, 2]
+                ci, ri = u.floor().long(), v.floor().long()
+                seen = (zk > 1e-3) & (ci >= 0) & (ci < W) & (ri >= 0) & (ri < H)
+                ok &= seen & (dmap[k][ri.clamp(0, H - 1), ci.clamp(0, W - 1)] <= margin_px)
+            return ok
+
         zs = (dist[j] + torch.linspace(-depth_span, depth_span, samples, dtype=torch.float64)).clamp(min=1e-3)
-        X = cen[j] + dwld[:, None, :] * zs[None, :, None]  # [N, T, 3]
-        inside = torch.ones(X.shape[:2], dtype=torch.bool)
-        for k in range(V):
-            if k == j:
-                continue
-            xc = X @ R[k].T + t[k]
-            z = xc[..., 2]
-            u = (K[k, 0, 0] * xc[..., 0] / z.clamp(min=1e-6) + K[k, 0, 2]).float()
-            v = (K[k, 1, 1] * xc[..., 1] / z.clamp(min=1e-6) + K[k, 1, 2]).float()
-            ci, ri = u.floor().long(), v.floor().long()
-            ok = (z > 1e-3) & (ci >= 0) & (ci < W) & (ri >= 0) & (ri < H)
-            d = dmap[k][ri.clamp(0, H - 1), ci.clamp(0, W - 1)]
-            inside &= ok & (d <= margin_px)
-        hit = inside.any(-1)
-        first = torch.where(hit, inside.float().argmax(-1), torch.zeros_like(rows))
-        last = torch.where(hit, samples - 1 - inside.flip(-1).float().argmax(-1), torch.zeros_like(rows))
-        zi = torch.where(hit, zs[first], torch.full_like(zs[first], float("nan")))
-        zo = torch.where(hit, zs[last], torch.full_like(zs[last], float("nan")))
-        z_in[j, rows, cols] = zi.float()
-        z_out[j, rows, cols] = zo.float()
+        step = float(zs[1] - zs[0])
+        ins = inside(zs.expand(rows.numel(), samples))
+        hit = ins.any(-1)
+        first = ins.float().argmax(-1)
+        last = samples - 1 - ins.flip(-1).float().argmax(-1)
+        # bisect [outside, inside] before the first and [inside, outside] after the last inside sample
+        lo_in, hi_in = zs[first] - step, zs[first]
+        lo_out, hi_out = zs[last], zs[last] + step
+        for _ in range(bisections):
+            mid_in, mid_out = (lo_in + hi_in) / 2, (lo_out + hi_out) / 2
+            res = inside(torch.stack([mid_in, mid_out], -1))
+            lo_in, hi_in = torch.where(res[:, 0], lo_in, mid_in), torch.where(res[:, 0], mid_in, hi_in)
+            lo_out, hi_out = torch.where(res[:, 1], mid_out, lo_out), torch.where(res[:, 1], hi_out, mid_out)
+        nan = torch.full_like(hi_in, float("nan"))
+        z_in[j, rows, cols] = torch.where(hit, hi_in, nan).float()
+        z_out[j, rows, cols] = torch.where(hit, lo_out, nan).float()
     return z_in, z_out
 
 
@@ -459,3 +474,38 @@ def hull_point_maps(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, thi
     thick = torch.nan_to_num((z_out - z_in).double(), nan=0.0).clamp(min=0.0)
     conf = torch.where(valid, 1.0 / (1.0 + thick / thickness_scale), torch.zeros_like(thick))
     return pts.float(), conf.float(), valid
+
+
+def axis_aligning_yaw(points: torch.Tensor, steps: int = 90) -> float:
+    """points `[N, 3]` (Y-up) -> the turn θ about +Y, in (−45°, 45°] (radians), after which the points' footprint
+    on the XZ plane has the smallest bounding rectangle with sides along X and Z (searched at `steps` angles
+    over a quarter turn, then refined by a parabola through the best and its neighbours).
+
+    Silhouettes fix the cameras only up to a turn of the whole set about the vertical; made objects stand
+    square to their own axes (and the canonical frame is defined up to quarter turns, method.md §4), so this
+    turn chooses the frame in which they do. For a footprint without corners (a disc) any turn is as good."""
+    check_shape(points, "[N, 3]", "points")
+    if points.shape[0] < 3:
+        return 0.0
+    xz = points[:, [0, 2]].double()
+    th = (torch.arange(steps, dtype=torch.float64) / steps - 0.5) * (math.pi / 2)  # [-45°, 45°)
+    c, s = torch.cos(th), torch.sin(th)
+    # a point turned by θ about +Y: x' = c·x + s·z, z' = −s·x + c·z
+    x = xz[:, 0:1] * c + xz[:, 1:2] * s
+    z = -xz[:, 0:1] * s + xz[:, 1:2] * c
+    area = (x.amax(0) - x.amin(0)) * (z.amax(0) - z.amin(0))
+    i = int(torch.argmin(area))
+    a0, a1, a2 = (float(area[(i + d) % steps]) for d in (-1, 0, 1))
+    denom = a0 - 2 * a1 + a2
+    off = 0.5 * (a0 - a2) / denom if denom > 1e-12 else 0.0
+    best = float(th[i]) + max(-1.0, min(1.0, off)) * (math.pi / 2) / steps
+    if best <= -math.pi / 4:
+        best += math.pi / 2
+    return best
+
+
+def turn_about_y(theta: float) -> torch.Tensor:
+    """`[3, 3]` float64 rotation turning points by θ about +Y with the convention of `axis_aligning_yaw`
+    (x' = cos θ·x + sin θ·z)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float64)

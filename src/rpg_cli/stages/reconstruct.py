@@ -24,6 +24,7 @@ project outside another view's mask (by > 2 px), unless that would drop more tha
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -233,9 +234,10 @@ def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.T
     """`--mask-refine hull`: the cameras that make the masks coherent (`solve_orbit_poses`, the network's as
     one start; with `--gt-cameras`, the dataset's), framed as the `bench` protocol frames objects
     (`framing_cameras`), and each view's points where its rays enter the visual hull of the other masks
-    (`hull_point_maps`, confidence from the hull's thickness)."""
-    from rpg_cli.geometry.silhouette_poses import (framing_cameras, hull_point_maps, orbit_from_w2c,
-                                                   solve_orbit_poses)
+    (`hull_point_maps`, confidence from the hull's thickness); solved cameras are then turned about +Y so
+    that the hull stands square to the axes (`axis_aligning_yaw`: view 0's azimuth lands in [−45°, 45°])."""
+    from rpg_cli.geometry.silhouette_poses import (axis_aligning_yaw, framing_cameras, hull_point_maps,
+                                                   orbit_from_w2c, solve_orbit_poses, turn_about_y)
 
     V, H, W = masks.shape
     meta: dict[str, Any] = {}
@@ -248,6 +250,13 @@ def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.T
         w2c, K = sol.w2c, sol.K
         meta = {"coherence_start_px": round(float(sol.start_cost), 3), "coherence_px": round(sol.cost, 3)}
     world, conf, valid = hull_point_maps(masks, w2c, K)
+    if not p.gt_cameras:  # the silhouettes leave the turn about +Y free: square the hull to the axes
+        theta = axis_aligning_yaw(world[valid])
+        Ry = turn_about_y(theta)
+        world = torch.where(valid[..., None], (world.double() @ Ry.T).float(), world)
+        w2c = w2c.clone()
+        w2c[:, :3, :3] = w2c[:, :3, :3] @ Ry.T
+        meta["yaw_deg"] = round(math.degrees(theta), 2)
     meta["hull_pixels"] = round(float(valid.sum()) / max(1, int(masks.sum())), 4)
     if int(valid.sum()) < 16:
         raise InputError(f"{p.images[0]}: the silhouettes have no common visual hull (--mask-refine hull); "
