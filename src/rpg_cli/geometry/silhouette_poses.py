@@ -41,7 +41,7 @@ from rpg_cli.checks import check_shape
 from rpg_cli.errors import InputError
 from rpg_cli.geometry.silhouette import outside_distance
 
-SOLVER_VERSION = 1
+SOLVER_VERSION = 2
 """Bumped when `solve_orbit_poses` or the hull changes what they return (the reconstruct stage's cache key)."""
 
 
@@ -121,6 +121,19 @@ def make_problem(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, pixel
                         samples, robust_px)
 
 
+HALF_FOV_RANGE = (math.radians(5.0), math.radians(35.0))  # the `bench` protocol's FOV range, halved
+
+
+def reframe(dist: torch.Tensor, fov_shift: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A view framed as the `bench` protocol frames it (the bounding sphere of radius √3 fills the image) at
+    distance `dist [V]`, seen with its half field of view changed by `fov_shift [B, V]` (radians; the result
+    kept in 5°–35°) and still framed so -> (focal multiplier `[B, V]`, distance `[B, V]`): the camera moves
+    along its axis and its focal changes so that the sphere keeps its image (tan h₀ / tan h, √3 / sin h)."""
+    h0 = torch.asin((math.sqrt(3.0) / dist.clamp(min=math.sqrt(3.0) * 1.0001)).clamp(max=1.0))
+    h = (h0 + fov_shift).clamp(*HALF_FOV_RANGE)
+    return torch.tan(h0) / torch.tan(h), math.sqrt(3.0) / torch.sin(h)
+
+
 def _ray_points_miss(prob: OrbitProblem, R, t, fx, fy, cx, cy, X: torch.Tensor) -> torch.Tensor:
     """World points X `[B, V, P, T, 3]` (from view j = dim 1) -> `[B, V, P, T]` the sum over the other views k
     of the outside distance (pixels) of X's projection into k."""
@@ -144,16 +157,18 @@ def _ray_points_miss(prob: OrbitProblem, R, t, fx, fy, cx, cy, X: torch.Tensor) 
 
 
 def coherence_cost(prob: OrbitProblem, az: torch.Tensor, el: torch.Tensor, log_scale: torch.Tensor,
-                   pixels: int | None = None) -> torch.Tensor:
+                   pixels: int | None = None, fov_shift: torch.Tensor | None = None) -> torch.Tensor:
     """Hypotheses az, el, log_scale `[B, V]` -> cost `[B]` (module doc). `pixels` uses only the first that many
-    boundary pixels of each view (a cheaper score). Each ray is sampled at `prob.samples` depths over
-    dist ± depth_span, then 8 more around its best sample (a finer minimum where a thin part passes)."""
+    boundary pixels of each view (a cheaper score). `fov_shift [B, V]`: each view's half field of view
+    changed at equal framing (`reframe`). Each ray is sampled at `prob.samples` depths over dist ±
+    depth_span, then 8 more around its best sample (a finer minimum where a thin part passes)."""
     B, V = az.shape
     dt = prob.dist_maps.dtype
     az, el, log_scale = az.to(dt), el.to(dt), log_scale.to(dt)
-    w2c = orbit_w2c(az, el, prob.dist.expand(B, V))  # [B, V, 4, 4]
+    fmul, dist = reframe(prob.dist, torch.zeros(B, V, dtype=dt) if fov_shift is None else fov_shift.to(dt))
+    w2c = orbit_w2c(az, el, dist)  # [B, V, 4, 4]
     R, t = w2c[..., :3, :3], w2c[..., :3, 3]
-    s = torch.exp(log_scale)
+    s = torch.exp(log_scale) * fmul
     fx, fy = prob.K[:, 0, 0] * s, prob.K[:, 1, 1] * s  # [B, V]
     cx, cy = prob.K[:, 0, 2].expand(B, V), prob.K[:, 1, 2].expand(B, V)
     pix = prob.pixels if pixels is None else prob.pixels[:, :pixels]
@@ -165,12 +180,12 @@ def coherence_cost(prob: OrbitProblem, az: torch.Tensor, el: torch.Tensor, log_s
     cen = -(R.transpose(-1, -2) @ t[..., None])[..., 0]  # [B, V, 3]
     T = prob.samples
     step = 2 * prob.depth_span / (T - 1)
-    ts = prob.dist[:, None] + torch.linspace(-prob.depth_span, prob.depth_span, T, dtype=dt)  # [V, T]
-    X = cen[:, :, None, None, :] + dwld[:, :, :, None, :] * ts[None, :, None, :, None]
+    ts = dist[..., None] + torch.linspace(-prob.depth_span, prob.depth_span, T, dtype=dt)  # [B, V, T]
+    X = cen[:, :, None, None, :] + dwld[:, :, :, None, :] * ts[:, :, None, :, None]
     with torch.no_grad():
         best = _ray_points_miss(prob, R, t, fx, fy, cx, cy, X).argmin(dim=-1)  # [B, V, P]
     fine = torch.linspace(-step, step, 8, dtype=dt)
-    tf = ts[torch.arange(V)[None, :, None], best] [..., None] + fine  # [B, V, P, 8]
+    tf = torch.gather(ts, 2, best)[..., None] + fine  # [B, V, P, 8]
     Xf = cen[:, :, None, None, :] + dwld[:, :, :, None, :] * tf[..., None]
     miss = _ray_points_miss(prob, R, t, fx, fy, cx, cy, Xf).min(dim=-1).values  # [B, V, P]
     r = prob.robust_px
@@ -203,7 +218,7 @@ def hull_points(mask: torch.Tensor, K: torch.Tensor, count: int = 64) -> torch.T
 
 
 def tangency_cost(rays: torch.Tensor, dist: torch.Tensor, az: torch.Tensor, el: torch.Tensor,
-                  excluded: float = 0.1) -> torch.Tensor:
+                  excluded: float = 0.1, fov_shift: torch.Tensor | None = None) -> torch.Tensor:
     """Epipolar tangency residual of hypotheses az, el `[B, V]` -> `[B]` (radians, mean over view pairs).
 
     For cameras j, k the planes through their baseline that touch silhouette cone j must be the ones that
@@ -212,9 +227,11 @@ def tangency_cost(rays: torch.Tensor, dist: torch.Tensor, az: torch.Tensor, el: 
     |ψmax_j − ψmax_k| over the hull rays `rays [V, Q, 3]` (`hull_points`). Exact for perspective cameras, and
     cheap enough to rank a few hundred thousand hypotheses before `coherence_cost` refines the best. A pair
     whose epipole falls inside a silhouette (angles spanning more than ±80°) cannot be scored and counts
-    `excluded` (about a random pair's residual), so that the search does not seek such pairs out."""
+    `excluded` (about a random pair's residual), so that the search does not seek such pairs out.
+    `fov_shift [B, V]`: each view's half field of view changed at equal framing (`reframe`)."""
     B, V = az.shape
-    w2c = orbit_w2c(az, el, dist.to(az.dtype).expand(B, V))
+    fmul, d = reframe(dist.to(az.dtype), torch.zeros_like(az) if fov_shift is None else fov_shift)
+    w2c = orbit_w2c(az, el, d)
     R = w2c[..., :3, :3]
     cen = -(R.transpose(-1, -2) @ w2c[..., :3, 3:])[..., 0]  # [B, V, 3]
     rays = rays.to(az.dtype)
@@ -230,8 +247,11 @@ def tangency_cost(rays: torch.Tensor, dist: torch.Tensor, az: torch.Tensor, el: 
             lo, hi, ok = [], [], torch.ones(B, dtype=torch.bool)
             for v in (j, k):
                 # (Rᵀ ray)·u = ray·(R u): one small matrix product per view instead of rotating every ray
-                x = (R[:, v] @ u1[..., None])[..., 0] @ rays[v].T  # [B, Q]
-                y = (R[:, v] @ u2[..., None])[..., 0] @ rays[v].T
+                # a focal × m divides the rays' x, y by m
+                a1, a2 = (R[:, v] @ u1[..., None])[..., 0], (R[:, v] @ u2[..., None])[..., 0]
+                m = fmul[:, v, None]
+                x = (a1[:, :2] / m) @ rays[v, :, :2].T + a1[:, 2:]  # [B, Q]
+                y = (a2[:, :2] / m) @ rays[v, :, :2].T + a2[:, 2:]
                 ratio = y / x.clamp(min=1e-6)  # tan ψ, monotonic in ψ on the front half
                 ok &= (x.amin(-1) > 0) & (ratio.abs().amax(-1) < lim)
                 lo.append(torch.atan(ratio.amin(-1)))
@@ -272,13 +292,13 @@ class OrbitSolution:
 def solve_orbit_poses(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, starts: torch.Tensor | None = None,
                       az0: float = 0.0, hypotheses: int = 32768, tangent_keep: int = 128, tangent_steps: int = 60,
                       keep: int = 8, steps: int = 30, prior: float = 0.05, scale_prior: float = 1.0,
-                      seed: int = 0, lr_deg: float = 2.0) -> OrbitSolution:
+                      fov: bool = True, seed: int = 0, lr_deg: float = 2.0) -> OrbitSolution:
     """Search the orbit poses of V views from their masks (module doc).
 
     Stages: `hypotheses` random (az, el) sets are ranked by `tangency_cost` (+ the prior); the best
     `tangent_keep` (and every given start) are refined by `tangent_steps` Adam steps on it; the best `keep` of
-    those by `coherence_cost` are refined by `steps` Adam steps on that (with each view's focal scale free,
-    view 0's fixed) and the best is returned.
+    those by `coherence_cost` are refined by `steps` Adam steps on that (with each view's field of view free,
+    `fov`, and its focal scale, view 0's fixed) and the best is returned.
 
     Args:
         masks `[V, H, W]` bool; K `[V, 3, 3]` intrinsics in mask pixels; dist `[V]` camera distances.
@@ -287,7 +307,9 @@ def solve_orbit_poses(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, 
         az0: view 0's azimuth (the gauge). prior: weight of the elevation prior (`elevation_prior_nll`, mean
             over views; the random elevations are drawn from it too): where the silhouettes are coherent
             from several configurations it prefers cameras above the horizon. scale_prior: weight of the
-            squared log focal scales (pixels per unit²). seed: the random hypotheses' generator seed.
+            squared log focal scales (pixels per unit²). fov: also refine each view's field of view at equal
+            framing (`reframe`: the camera distance and focal change together, from the `dist` given).
+            seed: the random hypotheses' generator seed.
         lr_deg: Adam's step in degrees (and in log scale × 1/57).
     """
     prob = make_problem(masks, K, dist)
@@ -309,11 +331,12 @@ def solve_orbit_poses(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, 
     rays = torch.stack([hull_points(masks[v], prob.K[v]) for v in range(V)])
     px = float(prob.K[:, 0, 0].mean())  # radians of tangency -> pixels, about
 
-    def tangent(a, e):
-        return tangency_cost(rays, prob.dist, a * free, e) * px + prior * elevation_prior_nll(e).mean(-1)
+    def tangent(a, e, g):  # g fixed per hypothesis: a free field of view lets the search drift to extremes
+        return (tangency_cost(rays, prob.dist, a * free, e, fov_shift=g) * px
+                + prior * elevation_prior_nll(e).mean(-1))
 
-    def coherent(a, e, lsc, pixels=None):
-        return (coherence_cost(prob, a * free, e, lsc * free, pixels=pixels)
+    def coherent(a, e, g, lsc, pixels=None):
+        return (coherence_cost(prob, a * free, e, lsc * free, pixels=pixels, fov_shift=g if fov else None)
                 + prior * elevation_prior_nll(e).mean(-1) + scale_prior * (lsc * free).pow(2).mean(-1) * px)
 
     def best_of(score, k):
@@ -331,26 +354,33 @@ def solve_orbit_poses(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, 
             opt.step()
         return [x.detach() for x in ps]
 
+    # the search keeps the given framing (drawing random fields of view too, or freeing them here, was
+    # measured worse: the hypotheses thin out, or drift to extreme views); the coherence stage frees them
+    gs = torch.zeros_like(az)
     with torch.no_grad():
-        score = torch.cat([tangent(az[i:i + 8192], el[i:i + 8192]) for i in range(0, az.shape[0], 8192)])
-        start_cost = float(coherent(az[:1], el[:1], torch.zeros_like(az[:1]))) if n_starts else None
+        score = torch.cat([tangent(az[i:i + 8192], el[i:i + 8192], gs[i:i + 8192])
+                           for i in range(0, az.shape[0], 8192)])
+        start_cost = float(coherent(az[:1], el[:1], gs[:1], torch.zeros_like(az[:1]))) if n_starts else None
     pick = best_of(score, tangent_keep)
-    az, el = adam([az[pick], el[pick]], tangent, tangent_steps)
+    gs = gs[pick]
+    az, el = adam([az[pick], el[pick]], lambda a, e: tangent(a, e, gs), tangent_steps)
     ls = torch.zeros_like(az)
     with torch.no_grad():
-        score = tangent(az, el)
+        score = tangent(az, el, gs)
     n_starts = min(n_starts, 1)  # the first start (kept at index 0) goes on
     pick = best_of(score, keep)
-    az, el, ls = adam([az[pick], el[pick], ls[pick]], coherent, steps)
+    az, el, gs, ls = adam([az[pick], el[pick], gs[pick], ls[pick]], coherent, steps)
     with torch.no_grad():
-        final = coherent(az, el, ls)
+        final = coherent(az, el, gs, ls)
         best = int(torch.argmin(final))
         a_b = torch.remainder(az[best] * free + az0 + math.pi, 2 * math.pi) - math.pi
         e_b, l_b = el[best], ls[best] * free
-        w2c = orbit_w2c(a_b.double(), e_b.double(), prob.dist.double())
+        fmul, d_b = reframe(prob.dist.double(), (gs[best] if fov else torch.zeros_like(gs[best])).double()[None])
+        w2c = orbit_w2c(a_b.double(), e_b.double(), d_b[0])
         K2 = prob.K.double().clone()
-        K2[:, 0, 0] *= torch.exp(l_b.double())
-        K2[:, 1, 1] *= torch.exp(l_b.double())
+        m = fmul[0] * torch.exp(l_b.double())
+        K2[:, 0, 0] *= m
+        K2[:, 1, 1] *= m
     return OrbitSolution(a_b.double(), e_b.double(), l_b.double(), w2c, K2, float(final[best]), start_cost)
 
 

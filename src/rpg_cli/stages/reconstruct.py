@@ -19,6 +19,11 @@ where the network's encoding has none) and refines every predicted camera (rotat
 focal) so that the points project inside every other view's mask and onto their own pixels (depth
 points move with their camera; the reference view stays fixed); `carve` also drops the points that
 project outside another view's mask (by > 2 px), unless that would drop more than half of them.
+`hull` (`rpg_cli.geometry.silhouette_poses`) does not trust the network's cameras at all: it searches the
+upright orbit cameras (looking at the origin, framed as the `bench` protocol frames objects) that make the
+masks coherent, the network's cameras being one start, turns them about +Y so the hull stands square to the
+axes, and takes each view's points where its rays enter the visual hull of the other masks, with
+confidence from the hull's thickness there (with `--gt-cameras`: the dataset's cameras, same points).
 """
 
 from __future__ import annotations
