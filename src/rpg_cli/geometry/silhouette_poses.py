@@ -289,6 +289,29 @@ class OrbitSolution:
     start_cost: float | None  # the same for the first given start (e.g. the network's cameras), if any
 
 
+def _adam(params: list[torch.Tensor], objective, steps: int, lr: float, betas=(0.9, 0.999), eps: float = 1e-8
+          ) -> list[torch.Tensor]:
+    """`steps` Adam steps (Kingma & Ba) minimising `objective(*params).sum()` -> the final parameters.
+
+    Written out (a few tensor ops) rather than torch.optim.Adam, whose construction imports torch._dynamo:
+    seconds of a cold run's time for a handful of parameters."""
+    ps = [x.detach().clone().requires_grad_(True) for x in params]
+    m = [torch.zeros_like(x) for x in ps]
+    v = [torch.zeros_like(x) for x in ps]
+    b1, b2 = betas
+    for i in range(1, steps + 1):
+        grads = torch.autograd.grad(objective(*ps).sum(), ps, allow_unused=True)
+        with torch.no_grad():
+            for x, g, mi, vi in zip(ps, grads, m, v):
+                if g is None:
+                    continue
+                mi.mul_(b1).add_(g, alpha=1 - b1)
+                vi.mul_(b2).addcmul_(g, g, value=1 - b2)
+                step = lr * mi / (1 - b1**i) / ((vi / (1 - b2**i)).sqrt() + eps)
+                x.sub_(step)
+    return [x.detach() for x in ps]
+
+
 def solve_orbit_poses(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, starts: torch.Tensor | None = None,
                       az0: float = 0.0, hypotheses: int = 32768, tangent_keep: int = 128, tangent_steps: int = 60,
                       keep: int = 8, steps: int = 30, prior: float = 0.05, scale_prior: float = 1.0,
@@ -346,13 +369,7 @@ def solve_orbit_poses(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, 
         return order[:k + n_starts]
 
     def adam(params, objective, n):
-        ps = [x.clone().requires_grad_(True) for x in params]
-        opt = torch.optim.Adam(ps, lr=math.radians(lr_deg))
-        for _ in range(n):
-            opt.zero_grad()
-            objective(*ps).sum().backward()
-            opt.step()
-        return [x.detach() for x in ps]
+        return _adam(params, objective, n, lr=math.radians(lr_deg))
 
     # the search keeps the given framing (drawing random fields of view too, or freeing them here, was
     # measured worse: the hypotheses thin out, or drift to extreme views); the coherence stage frees them

@@ -68,8 +68,10 @@ class Aggregator(nn.Module):
         self.global_blocks = make_blocks()
         self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, embed_dim))
         self.register_token = nn.Parameter(torch.zeros(1, 2, num_register_tokens, embed_dim))
-        nn.init.normal_(self.camera_token, std=1e-6)  # as upstream; loaded checkpoints overwrite both
-        nn.init.normal_(self.register_token, std=1e-6)
+        if not self.camera_token.is_meta:  # a meta build (from_pretrained) has nothing to draw; there the
+            # first random op on meta tensors costs seconds of torch's lazy decomposition set-up
+            nn.init.normal_(self.camera_token, std=1e-6)  # as upstream; loaded checkpoints overwrite both
+            nn.init.normal_(self.register_token, std=1e-6)
         self.patch_start_idx = 1 + num_register_tokens
         self.reset_buffers()
 
