@@ -271,16 +271,17 @@ def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.T
 
 def _view_pca_normals(pts: torch.Tensor, view: torch.Tensor, w2c: torch.Tensor, k: int = 16) -> torch.Tensor:
     """Per view, PCA normals of that view's points (k neighbours among them), turned towards its camera."""
+    from rpg_cli.geometry.cameras import camera_centers
     from rpg_cli.geometry.normals import pca_normals
 
     out = torch.zeros_like(pts)
-    w2c = w2c.double()
+    centers = camera_centers(w2c.double())
     for v in range(w2c.shape[0]):
         sel = view == v
         if int(sel.sum()) < 3:
             continue
         n = pca_normals(pts[sel], k=min(k, int(sel.sum())), orient=None).double()
-        c = -(w2c[v, :3, :3].T @ w2c[v, :3, 3])
+        c = centers[v]
         flip = ((c - pts[sel].double()) * n).sum(-1) < 0
         out[sel] = torch.where(flip[:, None], -n, n).float()
     return out
