@@ -266,6 +266,42 @@ def test_hull_mode_solves_the_cameras_from_the_masks_and_takes_the_hulls_points(
     assert computed(run_pipeline(replace(base, mask_refine="hull"), wd, until="reconstruct")) == []
 
 
+def test_hull_mode_with_one_view_inflates_its_silhouette(base, tmp_path):
+    """`--mask-refine hull` with one image: the framed orbit camera at the assumed elevation, and the points of
+    the mask's inflated solid: a front sheet facing the camera and a back sheet beyond the mid plane (normals
+    away from it), every point on its pixel's ray, the front trusted more."""
+    from rpg_cli.geometry.cameras import camera_centers
+    from rpg_cli.geometry.silhouette import silhouette_keep
+    from rpg_cli.geometry.silhouette_poses import orbit_from_w2c
+    from rpg_cli.stages.reconstruct import SHEET_CONFIDENCE, SINGLE_VIEW_ELEVATION_DEG
+
+    one = replace(base, images=base.images[:1], view_ids=base.view_ids[:1], mask_refine="hull")
+    res = run_pipeline(one, tmp_path / "w", until="reconstruct")
+    art = res.artifacts["reconstruct"]
+    assert art.header["meta"]["mask_refine"]["inflated"] is True
+    w2c = torch.from_numpy(np.asarray(art["w2c"]))
+    az, el, _ = orbit_from_w2c(w2c)
+    assert math.degrees(float(el[0])) == pytest.approx(SINGLE_VIEW_ELEVATION_DEG, abs=1e-6)
+    assert abs(math.degrees(float(az[0]))) <= 45.0 + 1e-6
+    pts = torch.from_numpy(np.asarray(art["points"])).double()
+    nrm = torch.from_numpy(np.asarray(art["normals"])).double()
+    conf = np.asarray(art["conf"])
+    assert set(np.unique(conf).tolist()) == set(SHEET_CONFIDENCE) and (np.asarray(art["view_index"]) == 0).all()
+    cam = camera_centers(w2c)[0]
+    forward = -cam / cam.norm()  # the optical axis (the camera looks at the origin)
+    ahead = (pts @ forward)  # signed distance past the mid plane
+    front = torch.from_numpy(conf == max(SHEET_CONFIDENCE))
+    assert float((ahead[front] <= 1e-4).double().mean()) > 0.95 and float((ahead[~front] >= -1e-4).double().mean()) > 0.95
+    facing = ((nrm * (cam - pts)).sum(-1) > 0)
+    assert float(facing[front].double().mean()) > 0.8 and float(facing[~front].double().mean()) < 0.2
+    masks = torch.from_numpy(np.asarray(res.artifacts["segment"]["recon_masks"], bool))
+    keep = silhouette_keep(pts.float(), torch.zeros(len(pts), dtype=torch.long), masks, w2c,
+                           torch.from_numpy(np.asarray(art["intrinsics"])), margin_px=1.0)
+    assert bool(keep.all())
+    again = run_pipeline(one, tmp_path / "w2", until="reconstruct")
+    assert np.array_equal(np.asarray(again.artifacts["reconstruct"]["points"]), np.asarray(art["points"]))
+
+
 def test_mask_refinement_default_follows_the_recon_checkpoint(base, random_models, tmp_path):
     import json
     import shutil
@@ -284,6 +320,18 @@ def test_mask_refinement_default_follows_the_recon_checkpoint(base, random_model
     assert by_default.params.mask_refine == "carve"
     assert computed(run_pipeline(replace(base, recon_weights=str(rec), mask_refine="carve"), wd, until="reconstruct")) == []
     assert run_pipeline(base, tmp_path / "w2", until="reconstruct").params.mask_refine == "none"
+    cfg["rpg"]["mask_refine"] = {"views": "carve", "one_view": "hull"}  # a recommendation per view count
+    (rec / "config.json").write_text(json.dumps(cfg))
+    read_recon_config.cache_clear()
+    two = replace(base, recon_weights=str(rec))
+    one = replace(two, images=base.images[:1], view_ids=base.view_ids[:1])
+    assert run_pipeline(two, tmp_path / "w4", until="segment").params.mask_refine == "carve"
+    assert run_pipeline(one, tmp_path / "w5", until="segment").params.mask_refine == "hull"
+    cfg["rpg"]["mask_refine"] = {"views": "carve", "single": "hull"}
+    (rec / "config.json").write_text(json.dumps(cfg))
+    read_recon_config.cache_clear()
+    with pytest.raises(RpgError, match="mask_refine"):
+        run_pipeline(two, tmp_path / "w6", until="reconstruct")
     cfg["rpg"]["mask_refine"] = "sculpt"
     (rec / "config.json").write_text(json.dumps(cfg))
     read_recon_config.cache_clear()

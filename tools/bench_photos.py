@@ -8,6 +8,7 @@ Writes `OUT/<name>.glb`, `OUT/<name>_preview.png` (input | result from its camer
 `OUT/photos.json`; prints one line per photo.
 
 Usage: python tools/bench_photos.py [PHOTO ...] [-o runs/bench_photos] [--weights DIR] [--recon-weights DIR]
+       [--mask-refine hull] [--init interp]
 """
 
 from __future__ import annotations
@@ -21,13 +22,15 @@ ROOT = Path(__file__).resolve().parents[1]
 PHOTOS = ROOT.parent / "shared" / "data" / "photos"
 
 
-def bench_photo(photo: Path, out: Path, weights: str | None, recon_weights: str | None, seed: int) -> dict:
+def bench_photo(photo: Path, out: Path, weights: str | None, recon_weights: str | None, seed: int,
+                mask_refine: str | None = None, init: str = "interp") -> dict:
     from rpg_cli.io.mesh import save_mesh
     from rpg_cli.pipeline import RunParams, run_pipeline
     from rpg_cli.render.preview import write_preview
     from rpg_cli.stages.color import vertex_colors
 
-    params = RunParams(images=(str(photo),), view_ids=(0,), weights=weights, recon_weights=recon_weights, seed=seed)
+    params = RunParams(images=(str(photo),), view_ids=(0,), weights=weights, recon_weights=recon_weights, seed=seed,
+                       mask_refine=mask_refine, init=init)
     t0 = time.perf_counter()
     res = run_pipeline(params, out / f".work_{photo.stem}")
     secs = time.perf_counter() - t0
@@ -48,6 +51,8 @@ def main() -> None:
     ap.add_argument("--weights", default=None, help="shape model folder (default: shipped rpg-tiny)")
     ap.add_argument("--recon-weights", default=None, help="CA-VGGT folder (default: shipped rpg-tiny)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--init", default="interp", help="the generation's initialisation (random | inv | pad | interp)")
+    ap.add_argument("--mask-refine", default=None, help="reconstruct's --mask-refine (default: the checkpoint's)")
     a = ap.parse_args()
     photos = a.photos or sorted(PHOTOS.glob("*.png"))
     if not photos:
@@ -55,13 +60,14 @@ def main() -> None:
     a.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for p in photos:
-        r = bench_photo(p, a.out, a.weights, a.recon_weights, a.seed)
+        r = bench_photo(p, a.out, a.weights, a.recon_weights, a.seed, a.mask_refine, a.init)
         rows.append(r)
         print(f"{r['photo']:<20} IoU {r['iou']:.3f} (after the colouring's camera correction {r['iou_corrected']:.3f})"
               f"  {r['faces']} faces  {r['seconds']:.1f} s", flush=True)
     ious = [r["iou"] for r in rows]
     summary = {"photos": rows, "mean_iou": round(sum(ious) / len(ious), 4), "min_iou": min(ious),
-               "target": 0.8, "met": all(x >= 0.8 for x in ious), "weights": a.weights, "recon_weights": a.recon_weights}
+               "target": 0.8, "met": all(x >= 0.8 for x in ious), "weights": a.weights, "recon_weights": a.recon_weights,
+               "mask_refine": a.mask_refine, "init": a.init}
     (a.out / "photos.json").write_text(json.dumps(summary, indent=1))
     print(f"mean IoU {summary['mean_iou']:.3f}, min {summary['min_iou']:.3f} (target ≥ 0.8 each: "
           f"{'met' if summary['met'] else 'not met'}); {a.out / 'photos.json'}")

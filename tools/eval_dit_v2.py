@@ -3,7 +3,7 @@
 For each of the first `--shapes` val shapes that have latents: four of its renders (views 0, 2, 4, 6) with
 their GT cameras, prepared exactly as tools/train_dit_v2.py trains (DINO input cache, Plücker rays in the
 relative canonical frame of the first view), the DiT samples from seeded noise (`--steps` intervals,
-RF-Solver order `--order`, conditional only: guidance 1, as rpg-tiny ships), the VAE decodes the sample
+RF-Solver order `--order`, guidance `--guidance`: 1 = conditional only, as rpg-tiny ships), the VAE decodes the sample
 hierarchically at `--resolution` (sign-change test), and the mesh is scored against the shape's surface
 samples (turned into the same frame): CD-L1 and F@0.1 on 20k points each. Beside it, the VAE ceiling: the
 same decoding of the shape's encoded latent (the DiT's training target). Each export is scored on the
@@ -131,6 +131,8 @@ def main() -> None:
     ap.add_argument("--shapes", type=int, default=12)
     ap.add_argument("--steps", type=int, default=25)
     ap.add_argument("--order", type=int, default=2)
+    ap.add_argument("--guidance", type=float, default=1.0,
+                    help="classifier-free guidance of the plain samples (1: conditional only, as rpg-tiny ships)")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path)
@@ -222,7 +224,7 @@ def main() -> None:
                 rows_path[str(t0)].append({"item": item, **score(vae, z, scale, gt, a.resolution)})
             for out, c in [(rows_out, ctx)] + ([(rows_uncond, torch.zeros_like(ctx))] if a.unconditional else []):
                 with torch.no_grad():
-                    v = make_velocity(dit, c, guidance=1.0)
+                    v = make_velocity(dit, c, guidance=a.guidance if c is ctx else 1.0)
                     z = sample(v, noise[None], uniform_grid(a.steps), order=a.order)[0]
                 out.append({"item": item, **score(vae, z, scale, gt, a.resolution)})
         report["exports"][str(path)] = {"step": dx["meta"].get("step"), "val": dx["meta"].get("val"),

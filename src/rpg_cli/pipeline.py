@@ -135,7 +135,8 @@ class RunParams:
     """depth (depth + cameras) | point_head."""
     mask_refine: str | None = None  # None: the reconstruction checkpoint's recommendation
     """Test-time use of the masks in reconstruct: none | cameras (principal points from the crops,
-    cameras refined to silhouette consistency) | carve (also drop points outside other views' masks)."""
+    cameras refined to silhouette consistency) | carve (also drop points outside other views' masks) | hull
+    (cameras from the silhouettes, points from the visual hull; one view: its mask inflated into a solid)."""
     keep_floaters: bool = False
     """Keep small disconnected mesh fragments."""
     max_faces: int | None = None
@@ -399,13 +400,16 @@ def recommended_points_from(params: RunParams) -> str:
 
 def recommended_mask_refine(params: RunParams) -> str:
     """The test-time use of the masks a reconstruction checkpoint recommends (`rpg.mask_refine` in its
-    config.json, measured with its `rpg.points_from`; none when absent). Runs without a reconstruction
-    network use none."""
+    config.json, measured with its `rpg.points_from`, with its own entry for runs of one image; none when
+    absent). Runs without a reconstruction network use none."""
     from rpg_cli.stages.model_configs import recon_config
 
     if params.cloud is not None or params.gt_points is not None or not params.images:
         return "none"
-    return recon_config(StageContext(params=params)).mask_refine
+    cfg = recon_config(StageContext(params=params))
+    if len(params.images) == 1 and cfg.mask_refine_one_view is not None:
+        return cfg.mask_refine_one_view
+    return cfg.mask_refine
 
 
 def check_view_limits(params: RunParams, ctx: StageContext, names: list[str]) -> None:

@@ -124,6 +124,9 @@ class ReconConfigSummary:
     """`rpg.cpu_dtype` of `config.json` (see `ShapeConfigSummary.cpu_dtype`)."""
     mask_refine: str = "none"
     """`rpg.mask_refine`: the recommended test-time use of the masks (none | cameras | carve | hull)."""
+    mask_refine_one_view: str | None = None
+    """The recommendation for runs of a single view, where it differs (`rpg.mask_refine` given as
+    `{"views": ..., "one_view": ...}`); None: `mask_refine` for every view count."""
 
 
 def recon_config(ctx: "StageContext") -> ReconConfigSummary:
@@ -156,15 +159,27 @@ def read_recon_config(folder: str, kind_override: str | None = None) -> ReconCon
         preprocess_mode=str(rpg.get("preprocess_mode") or "crop"),
         points_from=_points_from(rpg.get("points_from"), path),
         cpu_dtype=_cpu_dtype(rpg.get("cpu_dtype"), path),
-        mask_refine=_mask_refine(rpg.get("mask_refine"), path),
+        **_mask_refine(rpg.get("mask_refine"), path),
     )
 
 
-def _mask_refine(value: Any, path: Path) -> str:
-    v = "none" if value is None else str(value)
-    if v not in ("none", "cameras", "carve", "hull"):
-        raise WeightsError(f"{path}: rpg.mask_refine must be none, cameras, carve or hull, got {value!r}")
-    return v
+def _mask_refine(value: Any, path: Path) -> dict[str, str | None]:
+    """`rpg.mask_refine`: a mode for every run, or `{"views": mode, "one_view": mode}` (runs of one image)."""
+    modes = ("none", "cameras", "carve", "hull")
+
+    def mode(v: Any) -> str:
+        v = "none" if v is None else v
+        if not isinstance(v, str) or v not in modes:
+            raise WeightsError(f"{path}: rpg.mask_refine must be none, cameras, carve or hull (or an object "
+                               f'{{"views": ..., "one_view": ...}} of them), got {value!r}')
+        return v
+
+    if isinstance(value, dict):
+        if set(value) - {"views", "one_view"}:
+            mode(value)  # the error above, naming the object
+        return {"mask_refine": mode(value.get("views")),
+                "mask_refine_one_view": mode(value["one_view"]) if "one_view" in value else None}
+    return {"mask_refine": mode(value), "mask_refine_one_view": None}
 
 
 def _points_from(value: Any, path: Path) -> str:

@@ -24,6 +24,8 @@ upright orbit cameras (looking at the origin, framed as the `bench` protocol fra
 masks coherent, the network's cameras being one start, turns them about +Y so the hull stands square to the
 axes, and takes each view's points where its rays enter the visual hull of the other masks, with
 confidence from the hull's thickness there (with `--gt-cameras`: the dataset's cameras, same points).
+With one view there is no hull: its camera is framed the same way at `SINGLE_VIEW_ELEVATION_DEG`, and the
+points are the two sheets of its mask's inflated solid (`rpg_cli.geometry.inflation`).
 """
 
 from __future__ import annotations
@@ -64,6 +66,8 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
             from rpg_cli.geometry.silhouette_poses import ASSUMED_FOV_DEG, SOLVER_VERSION
 
             own["hull"] = {"fov_deg": ASSUMED_FOV_DEG, "solver": SOLVER_VERSION}
+            if len(p.images) == 1:
+                own["hull"]["inflation"] = {"elevation_deg": SINGLE_VIEW_ELEVATION_DEG, "sheets": SHEET_CONFIDENCE}
     if p.gt_points:
         own["gt_points"] = file_digest(p.gt_points)
         own["gt_points_samples"] = 100_000
@@ -162,6 +166,8 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
     keep_masks = masks
     if refine == "hull" and V > 1:  # cameras from the silhouettes, points from the visual hull
         w2c, K, world, conf_map, keep_masks, refine_meta = _hull_reconstruction(p, seg, masks, w2c)
+    elif refine == "hull":  # one view: the framed camera, points on its mask's inflated solid
+        w2c, K, world, conf_map, keep_masks, refine_meta = _inflated_reconstruction(p, seg, masks)
     elif params["points_from"] == "depth":
         world = depth_to_world_points(depth, w2c[:, :3].float(), K.float())
         conf_map = depth_conf
@@ -169,6 +175,9 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
         world = out["world_points"][0].float().cpu()
         conf_map = out["world_points_conf"][0].float().cpu()
     pts, conf, view, pix = select_points(world, conf_map, keep_masks, drop_percentile=params["conf_drop_percentile"])
+    sheet = None
+    if refine == "hull" and V == 1:  # the two "views" of the point maps are the front and back sheets
+        sheet, view = view, torch.zeros_like(view)
     if pts.shape[0] < 16:
         raise InputError(f"{p.images[0]}: the reconstruction kept only {pts.shape[0]} points; check the masks (--masks)")
     pix = pix.long()
@@ -197,7 +206,12 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
             pts, conf, view, pix = pts[keep], conf[keep], view[keep], pix[keep]
         else:
             refine_meta["carve_skipped"] = True
-    if refine == "hull" and V > 1:  # the hull's point maps end in steps at its edges: normals from neighbours
+    if sheet is not None:  # front sheet facing the camera, back sheet away from it
+        nrm = torch.zeros_like(pts)
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            sel = sheet == side
+            nrm[sel] = sign * _view_pca_normals(pts[sel], view[sel], w2c)
+    elif refine == "hull" and V > 1:  # the hull's point maps end in steps at its edges: normals from neighbours
         nrm = _view_pca_normals(pts, view, w2c)
     else:
         normals_map = point_map_normals(world, w2c_orient.float())
@@ -266,6 +280,47 @@ def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.T
     if int(valid.sum()) < 16:
         raise InputError(f"{p.images[0]}: the silhouettes have no common visual hull (--mask-refine hull); "
                          "check the masks or use another --mask-refine")
+    return w2c, K, world, conf, valid, meta
+
+
+SINGLE_VIEW_ELEVATION_DEG = 15.0
+"""The elevation assumed for a lone view (`--mask-refine hull` with one image): a photograph's usual vantage,
+a little above the object (the `bench` protocol draws three quarters of its views above the horizon)."""
+SHEET_CONFIDENCE = (1.0, 0.5)
+"""Confidence of the inflated solid's front sheet (what the view sees, up to its depth) and back sheet (guessed)."""
+
+
+def _inflated_reconstruction(p, seg: Artifact, masks: torch.Tensor):
+    """`--mask-refine hull` with one view: the camera framed as the `bench` protocol frames objects, looking at
+    the origin from azimuth 0 and `SINGLE_VIEW_ELEVATION_DEG` (with `--gt-cameras`, the dataset's), and the
+    points of the mask's inflated solid (`rpg_cli.geometry.inflation`) as two point maps (front, back sheet)
+    about the plane through the origin; then turned about +Y so that the solid stands square to the axes."""
+    from rpg_cli.geometry.inflation import inflate_silhouette
+    from rpg_cli.geometry.silhouette_poses import axis_aligning_yaw, framing_cameras, orbit_w2c, turn_about_y
+
+    _, H, W = masks.shape
+    meta: dict[str, Any] = {"inflated": True}
+    if p.gt_cameras:
+        w2c, K = _gt_cameras(p, seg)
+        depth = float(w2c[0, 2, 3])  # the origin's camera depth
+    else:
+        K, dist = framing_cameras(seg["original_sizes"], seg["recon_boxes"], (H, W))
+        el = torch.tensor([math.radians(SINGLE_VIEW_ELEVATION_DEG)], dtype=torch.float64)
+        w2c = orbit_w2c(torch.zeros(1, dtype=torch.float64), el, dist[:1])
+        depth = float(dist[0])
+    front, back, _ = inflate_silhouette(masks[0], w2c[0], K[0], depth)
+    world = torch.stack([front, back])
+    valid = torch.stack([masks[0], masks[0]])
+    if int(masks[0].sum()) < 16:
+        raise InputError(f"{p.images[0]}: the mask has fewer than 16 pixels (--mask-refine hull)")
+    if not p.gt_cameras:
+        theta = axis_aligning_yaw(world[valid])
+        Ry = turn_about_y(theta)
+        world = torch.where(valid[..., None], (world.double() @ Ry.T).float(), world)
+        w2c = w2c.clone()
+        w2c[:, :3, :3] = w2c[:, :3, :3] @ Ry.T
+        meta["yaw_deg"] = round(math.degrees(theta), 2)
+    conf = torch.stack([torch.full((H, W), c, dtype=torch.float32) for c in SHEET_CONFIDENCE]) * valid
     return w2c, K, world, conf, valid, meta
 
 
