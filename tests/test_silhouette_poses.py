@@ -13,6 +13,7 @@ from rpg_cli.geometry.silhouette_poses import (
     axis_aligning_yaw,
     coherence_cost,
     elevation_prior_nll,
+    fit_depth_to_intervals,
     framing_cameras,
     hull_depth_interval,
     hull_point_maps,
@@ -169,6 +170,37 @@ def test_hull_contains_the_surface_and_its_points_are_near_it(scene):
     hi, lo = err[c >= c.median()], err[c < c.median()]
     assert float(hi.mean()) < float(lo.mean())
     assert bool((conf[~valid] == 0).all()) and bool((pts[~valid] == 0).all())
+
+
+def test_a_networks_depth_is_mapped_onto_the_hull_and_recovers_what_it_cannot_see(scene):
+    """A depth map known only up to an affine map per view (a network's, in its own scale): where the hull
+    pins the map down, the fit recovers it; where the hull is loose (view 0 of this scene fits a plane at any
+    depth), it leans toward the hull's entry depths. Either way the fused points are closer to the true
+    surface than the hull's own entry points, and a depth map of noise stays inside the hull."""
+    w2c, K, masks, depth = scene
+    z_in, z_out = hull_depth_interval(masks, w2c, K)
+    valid = torch.isfinite(z_in)
+    warped = torch.where(valid, (depth - 1.5) / 0.8, torch.zeros_like(depth))  # true = 0.8·warped + 1.5
+    for v in range(4):
+        sel = valid[v]
+        a, b, rim, inside = fit_depth_to_intervals(warped[v][sel], z_in[v][sel], z_out[v][sel])
+        assert 0 < a <= 0.8 * 1.05 and inside > 0.8
+        if v > 0:
+            assert a == pytest.approx(0.8, rel=0.15) and b == pytest.approx(1.5, abs=0.3)
+    fits = []
+    pts, conf, ok = hull_point_maps(masks, w2c, K, depth=warped, fits=fits)
+    plain, _, _ = hull_point_maps(masks, w2c, K)
+    assert len(fits) == 4 and torch.equal(ok, valid)
+    R, t = w2c[:, :3, :3].float(), w2c[:, :3, 3].float()
+    z_fused = torch.einsum("vij,vhwj->vhwi", R, pts)[..., 2] + t[:, None, None, 2]
+    z_plain = torch.einsum("vij,vhwj->vhwi", R, plain)[..., 2] + t[:, None, None, 2]
+    err_fused = (z_fused[valid] - depth[valid].float()).abs()
+    err_plain = (z_plain[valid] - depth[valid].float()).abs()
+    assert float(err_fused.median()) < 0.6 * float(err_plain.median()) and float(err_fused.mean()) < 0.5 * float(err_plain.mean())
+    noise = torch.rand(depth.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 10
+    pts_n, _, _ = hull_point_maps(masks, w2c, K, depth=noise)
+    z_n = torch.einsum("vij,vhwj->vhwi", R, pts_n)[..., 2] + t[:, None, None, 2]
+    assert bool((z_n[valid] >= z_in[valid] - 1e-4).all() and (z_n[valid] <= z_out[valid] + 1e-4).all())
 
 
 def test_bad_input_is_named():

@@ -41,7 +41,7 @@ from rpg_cli.checks import check_shape
 from rpg_cli.errors import InputError
 from rpg_cli.geometry.silhouette import outside_distance
 
-SOLVER_VERSION = 2
+SOLVER_VERSION = 3
 """Bumped when `solve_orbit_poses` or the hull changes what they return (the reconstruct stage's cache key)."""
 
 
@@ -493,15 +493,70 @@ def framing_cameras(original_sizes, boxes, size: tuple[int, int], fov_deg: float
     return torch.stack(Ks), dist
 
 
-def hull_point_maps(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, thickness_scale: float = 0.1
+def _weighted_median(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Row-wise weighted median: x, w `[A, N]` -> `[A]` (the smallest x with half the weight at or below it)."""
+    xs, order = x.sort(1)
+    cw = w.expand_as(x).gather(1, order).cumsum(1)
+    k = (cw < 0.5 * cw[:, -1:]).sum(1, keepdim=True).clamp(max=x.shape[1] - 1)
+    return xs.gather(1, k)[:, 0]
+
+
+def fit_depth_to_intervals(depth: torch.Tensor, z_in: torch.Tensor, z_out: torch.Tensor, rim_weight: float = 2.0,
+                           thickness_scale: float = 0.1, coarse: int = 48, fine: int = 24
+                           ) -> tuple[float, float, float, float]:
+    """The affine map z = a·depth + b (a > 0) of one view's depths `[N]` onto the visual hull: close to the
+    hull's entry depth z_in where the hull is thin (there the entry is the surface), and inside the
+    intervals [z_in, z_out] `[N]` everywhere -> (a, b, rim residual, fraction inside). Where the hull is
+    loose everywhere, the intervals leave the scale a free and the rim term leans it toward the entry depths
+    (a flatter map): the fused points then sit between the hull's entry and the network's depth.
+
+    cost(a, b) = Σ dist(a·d + b, [z_in, z_out]) + `rim_weight` · Σ w·|a·d + b − z_in|, w = 1 / (1 + thickness /
+    `thickness_scale`). Both terms are sums of |b − ·| (dist to an interval = ½|b − lo| + ½|b − hi| − const),
+    so for a fixed a the best b is a weighted median of the bounds; a is searched on a log grid (×/÷ 4 about
+    the ratio of the medians), then refined. The rim residual is the w-weighted mean |a·d + b − z_in|."""
+    d, lo_z, hi_z = depth.double(), z_in.double(), z_out.double()
+    if d.numel() == 0:
+        return 1.0, 0.0, 0.0, 1.0
+    w = 1.0 / (1.0 + (hi_z - lo_z).clamp(min=0) / thickness_scale)
+    weights = torch.cat([0.5 + rim_weight * w, torch.full_like(w, 0.5)])[None]
+
+    def best_b(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # a [A] -> b [A], cost [A]
+        lo, hi = lo_z[None] - a[:, None] * d[None], hi_z[None] - a[:, None] * d[None]
+        b = _weighted_median(torch.cat([lo, hi], 1), weights)
+        x = b[:, None]
+        cost = ((lo - x).clamp(min=0) + (x - hi).clamp(min=0) + rim_weight * w * (x - lo).abs()).mean(1)
+        return b, cost
+
+    a0 = float((0.5 * (lo_z + hi_z)).median() / d.median().clamp(min=1e-6))
+    a = a0 * torch.logspace(-math.log10(4.0), math.log10(4.0), coarse, dtype=torch.float64)
+    b, cost = best_b(a)
+    i = int(cost.argmin())
+    step = math.log(4.0 * 4.0) / (coarse - 1)
+    a = float(a[i]) * torch.exp(torch.linspace(-step, step, fine, dtype=torch.float64))
+    b, cost = best_b(a)
+    i = int(cost.argmin())
+    z = float(a[i]) * d + float(b[i])
+    rim = float((w * (z - lo_z).abs()).sum() / w.sum())
+    inside = float(((z >= lo_z) & (z <= hi_z)).double().mean())
+    return float(a[i]), float(b[i]), rim, inside
+
+
+def hull_point_maps(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, thickness_scale: float = 0.1,
+                    depth: torch.Tensor | None = None, fits: list | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The visual hull's surface as each view sees it: masks `[V, H, W]`, cameras -> (world points
     `[V, H, W, 3]` float32, confidence `[V, H, W]` float32, valid `[V, H, W]` bool).
 
     A pixel's point is where its ray enters the hull of the other views' masks (`hull_depth_interval`); the
     surface it sees lies between there and where the ray leaves, so the point is off by at most that
-    thickness: confidence = 1 / (1 + thickness / `thickness_scale`) (1 on a silhouette's rim, where the ray
-    grazes the object). Invalid pixels (outside the mask, or the ray misses the hull) hold zeros."""
+    thickness: confidence = 1 / (1 + thickness / `thickness_scale`) (1 where the other views' silhouettes pin
+    the surface down). Invalid pixels (outside the mask, or the ray misses the hull) hold zeros.
+
+    With a network's `depth` `[V, H, W]` (its own cameras' depths, any scale), the point is instead where that
+    depth, mapped per view onto the hull (`fit_depth_to_intervals`: affine, agreeing with the hull's rims),
+    falls on the ray, clamped into the pixel's interval: the hull cannot see a concavity (a bowl's inside, a
+    lamp's shade), a depth map can, and the hull keeps it from straying outside the silhouettes. Each view's
+    fit (a, b, rim residual, fraction inside) is appended to `fits` when given."""
     z_in, z_out = hull_depth_interval(masks, w2c, K)
     V, H, W = masks.shape
     w2c = w2c.double()
@@ -516,6 +571,15 @@ def hull_point_maps(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, thi
     dwld = torch.einsum("vji,vhwj->vhwi", R, dcam)
     valid = torch.isfinite(z_in) & masks
     z = torch.nan_to_num(z_in.double(), nan=0.0)
+    if depth is not None:  # a network's depths, mapped per view onto the intervals, then kept inside them
+        z = z.clone()
+        for v in range(V):
+            sel = valid[v]
+            a, b, rim, inside = fit_depth_to_intervals(depth[v][sel], z_in[v][sel], z_out[v][sel])
+            if fits is not None:
+                fits.append({"a": round(a, 4), "b": round(b, 4), "rim": round(rim, 4), "inside": round(inside, 4)})
+            z[v][sel] = torch.minimum(torch.maximum(a * depth[v][sel].double() + b, z_in[v][sel].double()),
+                                      z_out[v][sel].double())
     pts = cen[:, None, None, :] + dwld * z[..., None]
     pts = torch.where(valid[..., None], pts, torch.zeros_like(pts))
     thick = torch.nan_to_num((z_out - z_in).double(), nan=0.0).clamp(min=0.0)

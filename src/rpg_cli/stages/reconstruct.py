@@ -22,8 +22,9 @@ project outside another view's mask (by > 2 px), unless that would drop more tha
 `hull` (`rpg_cli.geometry.silhouette_poses`) does not trust the network's cameras at all: it searches the
 upright orbit cameras (looking at the origin, framed as the `bench` protocol frames objects) that make the
 masks coherent, the network's cameras being one start, turns them about +Y so the hull stands square to the
-axes, and takes each view's points where its rays enter the visual hull of the other masks, with
-confidence from the hull's thickness there (with `--gt-cameras`: the dataset's cameras, same points).
+axes, and takes each view's points on its rays inside the visual hull of the other masks, where the network's
+depth (mapped per view onto the hull) puts them, with confidence from the hull's thickness there (with
+`--gt-cameras`: the dataset's cameras, same points).
 With one view there is no hull: its camera is framed the same way at `SINGLE_VIEW_ELEVATION_DEG`, and the
 points are the two sheets of its mask's inflated solid (`rpg_cli.geometry.inflation`).
 """
@@ -165,7 +166,7 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
     refine_meta: dict[str, Any] = {}
     keep_masks = masks
     if refine == "hull" and V > 1:  # cameras from the silhouettes, points from the visual hull
-        w2c, K, world, conf_map, keep_masks, refine_meta = _hull_reconstruction(p, seg, masks, w2c)
+        w2c, K, world, conf_map, keep_masks, refine_meta = _hull_reconstruction(p, seg, masks, w2c, depth)
     elif refine == "hull":  # one view: the framed camera, points on its mask's inflated solid
         w2c, K, world, conf_map, keep_masks, refine_meta = _inflated_reconstruction(p, seg, masks)
     elif params["points_from"] == "depth":
@@ -249,12 +250,14 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
     )
 
 
-def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.Tensor):
+def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.Tensor, depth_net: torch.Tensor):
     """`--mask-refine hull`: the cameras that make the masks coherent (`solve_orbit_poses`, the network's as
     one start; with `--gt-cameras`, the dataset's), framed as the `bench` protocol frames objects
     (`framing_cameras`), and each view's points where its rays enter the visual hull of the other masks
     (`hull_point_maps`, confidence from the hull's thickness); solved cameras are then turned about +Y so
-    that the hull stands square to the axes (`axis_aligning_yaw`: view 0's azimuth lands in [−45°, 45°])."""
+    that the hull stands square to the axes (`axis_aligning_yaw`: view 0's azimuth lands in [−45°, 45°]).
+    The network's depth maps (`depth_net`, its own cameras) place each point inside its pixel's hull interval,
+    mapped per view onto the hull, so that concavities the silhouettes cannot see survive."""
     from rpg_cli.geometry.silhouette_poses import (axis_aligning_yaw, framing_cameras, hull_point_maps,
                                                    orbit_from_w2c, solve_orbit_poses, turn_about_y)
 
@@ -268,7 +271,9 @@ def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.T
         sol = solve_orbit_poses(masks, K0, dist, starts=torch.stack([az, el], -1)[None])
         w2c, K = sol.w2c, sol.K
         meta = {"coherence_start_px": round(float(sol.start_cost), 3), "coherence_px": round(sol.cost, 3)}
-    world, conf, valid = hull_point_maps(masks, w2c, K)
+    fits: list[dict] = []
+    world, conf, valid = hull_point_maps(masks, w2c, K, depth=depth_net, fits=fits)
+    meta["depth_fits"] = fits
     if not p.gt_cameras:  # the silhouettes leave the turn about +Y free: square the hull to the axes
         theta = axis_aligning_yaw(world[valid])
         Ry = turn_about_y(theta)
