@@ -35,9 +35,9 @@ class FourierEmbedder(nn.Module):
     def __init__(self, num_freqs: int = 6, include_pi: bool = True, input_dim: int = 3,
                  include_input: bool = True) -> None:
         super().__init__()
-        freqs = 2.0 ** torch.arange(num_freqs, dtype=torch.float32)
-        if include_pi:
-            freqs = freqs * math.pi
+        # from Python floats (2^k·π rounds to float32 exactly as the float32 product does): a factory, so a
+        # meta-device build does no arithmetic (which would import torch._dynamo, seconds of a cold run)
+        freqs = torch.tensor([2.0**k * (math.pi if include_pi else 1.0) for k in range(num_freqs)], dtype=torch.float32)
         self.register_buffer("frequencies", freqs, persistent=False)
         self.num_freqs = num_freqs
         self.include_input = include_input or num_freqs == 0

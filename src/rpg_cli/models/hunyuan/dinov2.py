@@ -89,10 +89,11 @@ class Dinov2Embeddings(nn.Module):
         super().__init__()
         n = (cfg.image_size // cfg.patch_size) ** 2
         self.patch_size = cfg.patch_size
-        self.cls_token = nn.Parameter(torch.randn(1, 1, cfg.hidden_size) * 0.02)
+        self.cls_token = nn.Parameter(torch.normal(0.0, 0.02, size=(1, 1, cfg.hidden_size)))  # a factory: no
+        # arithmetic on a meta build (that would import torch._dynamo, seconds of a cold run)
         self.mask_token = nn.Parameter(torch.zeros(1, cfg.hidden_size))
         self.patch_embeddings = Dinov2PatchEmbeddings(cfg)
-        self.position_embeddings = nn.Parameter(torch.randn(1, n + 1, cfg.hidden_size) * 0.02)
+        self.position_embeddings = nn.Parameter(torch.normal(0.0, 0.02, size=(1, n + 1, cfg.hidden_size)))
 
     def interpolate_pos_encoding(self, num_patches: int, height: int, width: int) -> torch.Tensor:
         pos = self.position_embeddings
@@ -177,7 +178,7 @@ def canonical_dinov2_keys(state_dict: Mapping[str, torch.Tensor]) -> dict[str, t
 class Dinov2LayerScale(nn.Module):
     def __init__(self, cfg: Dinov2Config) -> None:
         super().__init__()
-        self.lambda1 = nn.Parameter(cfg.layerscale_value * torch.ones(cfg.hidden_size))
+        self.lambda1 = nn.Parameter(torch.full((cfg.hidden_size,), float(cfg.layerscale_value)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x * self.lambda1
