@@ -21,7 +21,8 @@ Per source (and mode), the mean over objects of:
 Keys are the source names (`depth`, `point_head`), with `+<mode>` appended for a mode given other than
 none (without `--mask-refine`, each run uses the checkpoint's recommendation, `rpg.mask_refine`).
 
-`hull` takes neither source (its points are the visual hull's), so its rows differ only in name.
+`hull` takes neither source (its points are placed inside the visual hull by the depth head's map, whatever
+`--points-from` says), so its rows differ only in name.
 
 Usage: python tools/bench_recon.py DATASET [--points-from depth,point_head] [--mask-refine none,carve,hull]
            [--recon-weights DIR] [--json [OUT]]     (--json alone: one JSON object on stdout)
