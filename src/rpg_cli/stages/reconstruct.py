@@ -258,8 +258,7 @@ def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.T
     that the hull stands square to the axes (`axis_aligning_yaw`: view 0's azimuth lands in [−45°, 45°]).
     The network's depth maps (`depth_net`, its own cameras) place each point inside its pixel's hull interval,
     mapped per view onto the hull, so that concavities the silhouettes cannot see survive."""
-    from rpg_cli.geometry.silhouette_poses import (axis_aligning_yaw, framing_cameras, hull_point_maps,
-                                                   orbit_from_w2c, solve_orbit_poses, turn_about_y)
+    from rpg_cli.geometry.silhouette_poses import framing_cameras, hull_point_maps, orbit_from_w2c, solve_orbit_poses
 
     V, H, W = masks.shape
     meta: dict[str, Any] = {}
@@ -275,17 +274,26 @@ def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.T
     world, conf, valid = hull_point_maps(masks, w2c, K, depth=depth_net, fits=fits)
     meta["depth_fits"] = fits
     if not p.gt_cameras:  # the silhouettes leave the turn about +Y free: square the hull to the axes
-        theta = axis_aligning_yaw(world[valid])
-        Ry = turn_about_y(theta)
-        world = torch.where(valid[..., None], (world.double() @ Ry.T).float(), world)
-        w2c = w2c.clone()
-        w2c[:, :3, :3] = w2c[:, :3, :3] @ Ry.T
-        meta["yaw_deg"] = round(math.degrees(theta), 2)
+        world, w2c, meta["yaw_deg"] = _square_to_axes(world, valid, w2c)
     meta["hull_pixels"] = round(float(valid.sum()) / max(1, int(masks.sum())), 4)
     if int(valid.sum()) < 16:
         raise InputError(f"{p.images[0]}: the silhouettes have no common visual hull (--mask-refine hull); "
                          "check the masks or use another --mask-refine")
     return w2c, K, world, conf, valid, meta
+
+
+def _square_to_axes(world: torch.Tensor, valid: torch.Tensor, w2c: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Point maps `[S, H, W, 3]` (valid `[S, H, W]`) and the cameras that see them, turned together about +Y so
+    that the points' footprint stands square to the axes (`axis_aligning_yaw`) -> (world, w2c, turn in degrees)."""
+    from rpg_cli.geometry.silhouette_poses import axis_aligning_yaw, turn_about_y
+
+    theta = axis_aligning_yaw(world[valid])
+    Ry = turn_about_y(theta)
+    world = torch.where(valid[..., None], (world.double() @ Ry.T).float(), world)
+    w2c = w2c.clone()
+    w2c[:, :3, :3] = w2c[:, :3, :3] @ Ry.T
+    return world, w2c, round(math.degrees(theta), 2)
 
 
 SINGLE_VIEW_ELEVATION_DEG = 15.0
@@ -301,7 +309,7 @@ def _inflated_reconstruction(p, seg: Artifact, masks: torch.Tensor):
     points of the mask's inflated solid (`rpg_cli.geometry.inflation`) as two point maps (front, back sheet)
     about the plane through the origin; then turned about +Y so that the solid stands square to the axes."""
     from rpg_cli.geometry.inflation import inflate_silhouette
-    from rpg_cli.geometry.silhouette_poses import axis_aligning_yaw, framing_cameras, orbit_w2c, turn_about_y
+    from rpg_cli.geometry.silhouette_poses import framing_cameras, orbit_w2c
 
     _, H, W = masks.shape
     meta: dict[str, Any] = {"inflated": True}
@@ -319,12 +327,7 @@ def _inflated_reconstruction(p, seg: Artifact, masks: torch.Tensor):
     if int(masks[0].sum()) < 16:
         raise InputError(f"{p.images[0]}: the mask has fewer than 16 pixels (--mask-refine hull)")
     if not p.gt_cameras:
-        theta = axis_aligning_yaw(world[valid])
-        Ry = turn_about_y(theta)
-        world = torch.where(valid[..., None], (world.double() @ Ry.T).float(), world)
-        w2c = w2c.clone()
-        w2c[:, :3, :3] = w2c[:, :3, :3] @ Ry.T
-        meta["yaw_deg"] = round(math.degrees(theta), 2)
+        world, w2c, meta["yaw_deg"] = _square_to_axes(world, valid, w2c)
     conf = torch.stack([torch.full((H, W), c, dtype=torch.float32) for c in SHEET_CONFIDENCE]) * valid
     return w2c, K, world, conf, valid, meta
 
