@@ -253,11 +253,11 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
 def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.Tensor, depth_net: torch.Tensor):
     """`--mask-refine hull`: the cameras that make the masks coherent (`solve_orbit_poses`, the network's as
     one start; with `--gt-cameras`, the dataset's), framed as the `bench` protocol frames objects
-    (`framing_cameras`), and each view's points where its rays enter the visual hull of the other masks
-    (`hull_point_maps`, confidence from the hull's thickness); solved cameras are then turned about +Y so
-    that the hull stands square to the axes (`axis_aligning_yaw`: view 0's azimuth lands in [−45°, 45°]).
-    The network's depth maps (`depth_net`, its own cameras) place each point inside its pixel's hull interval,
-    mapped per view onto the hull, so that concavities the silhouettes cannot see survive."""
+    (`framing_cameras`), and each view's points on its rays inside the visual hull of the other masks, where
+    the network's depth map (`depth_net`, its own cameras), mapped per view onto the hull, puts them, so that
+    concavities the silhouettes cannot see survive (`hull_point_maps`, confidence from the hull's thickness);
+    solved cameras are then turned about +Y so that the hull stands square to the axes (`axis_aligning_yaw`:
+    view 0's azimuth lands in [−45°, 45°])."""
     from rpg_cli.geometry.silhouette_poses import framing_cameras, hull_point_maps, orbit_from_w2c, solve_orbit_poses
 
     V, H, W = masks.shape
@@ -312,6 +312,8 @@ def _inflated_reconstruction(p, seg: Artifact, masks: torch.Tensor):
     from rpg_cli.geometry.silhouette_poses import framing_cameras, orbit_w2c
 
     _, H, W = masks.shape
+    if int(masks[0].sum()) < 16:
+        raise InputError(f"{p.images[0]}: the mask has fewer than 16 pixels (--mask-refine hull)")
     meta: dict[str, Any] = {"inflated": True}
     if p.gt_cameras:
         w2c, K = _gt_cameras(p, seg)
@@ -324,8 +326,6 @@ def _inflated_reconstruction(p, seg: Artifact, masks: torch.Tensor):
     front, back, _ = inflate_silhouette(masks[0], w2c[0], K[0], depth)
     world = torch.stack([front, back])
     valid = torch.stack([masks[0], masks[0]])
-    if int(masks[0].sum()) < 16:
-        raise InputError(f"{p.images[0]}: the mask has fewer than 16 pixels (--mask-refine hull)")
     if not p.gt_cameras:
         world, w2c, meta["yaw_deg"] = _square_to_axes(world, valid, w2c)
     conf = torch.stack([torch.full((H, W), c, dtype=torch.float32) for c in SHEET_CONFIDENCE]) * valid
