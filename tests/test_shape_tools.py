@@ -394,3 +394,58 @@ def test_pair_tokens_reorders_each_set_onto_its_noise():
     far = torch.randn(2, 32, 8, generator=g) * 2 + 1
     cost = lambda z: float((z - x0).square().sum())  # noqa: E731
     assert cost(td.pair_tokens(far, x0)) < cost(far)  # never farther than the order it came in
+
+
+def test_half_token_steps_train_on_the_pipelines_half_latents_and_the_ema_export_ships(tmp_path):
+    """`--half-tokens 1`: every step's targets are T/2-token latents (the first T/2 farthest points, as the
+    pipeline's pad/interp encode them), cached beside the full ones and validated; the run's weight EMA then
+    exports (tools/export_dit_ema.py) with the lineage that shipping records."""
+    data = tmp_path / "data"
+    _write_data(data, "train", range(0, 3))
+    _write_data(data, "val", range(0, 2))
+    vae = tmp_path / "vae.pt"
+    _tiny_vae(vae)
+    run, export = tmp_path / "run", tmp_path / "export"
+    cmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--size", "s", "--vae", str(vae), "--total-steps", "2",
+           "--batch", "2", "--val-every", "2", "--val-shapes", "2", "--threads", "1", "--data", str(data),
+           "--run", str(run), "--export", str(export), "--warmup", "1", "--latents", str(tmp_path / "lat"),
+           "--half-tokens", "1", "--pair-tokens"]
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
+    half_dir = tmp_path / "lat" / "train" / f"{td.vae_tag(vae)}-t8"
+    blob = torch.load(next(half_dir.glob("lat_*.pt")), weights_only=True)
+    assert blob["lat"].shape == (3, 4, 8, 4)  # 3 shapes x 4 quarter turns x T/2 x C
+    full = torch.load(next((tmp_path / "lat" / "train" / td.vae_tag(vae)).glob("lat_*.pt")), weights_only=True)
+    assert full["lat"].shape == (3, 4, 16, 4) and not torch.equal(full["lat"][:, :, :8], blob["lat"])
+    log = (export / "train.log").read_text()
+    assert "100% of the steps on 8-token latents" in log
+    hist = json.loads((run / "curve.json").read_text())
+    assert hist[-1]["val_ema_paired_half"] > 0 and hist[-1]["val_ema_paired_half"] != hist[-1]["val_ema_paired"]
+    ck = torch.load(run / "ckpt.pt", weights_only=False)
+    assert ck["run"]["args"]["half_tokens"] == 1.0
+    # a resumed sitting keeps the run's share without the flag
+    assert cmd[-3:] == ["--half-tokens", "1", "--pair-tokens"]
+    subprocess.run(cmd[:-3] + ["--extend-to", "3"], check=True, capture_output=True, env=env)
+    ck = torch.load(run / "ckpt.pt", weights_only=False)
+    assert ck["run"]["step"] == 3 and ck["run"]["args"]["half_tokens"] == 1.0 and ck["run"]["args"]["pair_tokens"]
+
+    out = tmp_path / "ema.pt"
+    subprocess.run([sys.executable, str(TOOLS / "export_dit_ema.py"), str(run), str(vae), str(out)], check=True,
+                   capture_output=True, env=env)
+    meta = torch.load(out, weights_only=False)["meta"]
+    assert meta["weights"] == "ema" and meta["step"] == 3 and meta["shapes"] == 3 and meta["wall_s"] > 0
+    hist = json.loads((run / "curve.json").read_text())
+    assert hist[-1]["step"] == 3 and meta["val"] == hist[-1]["val_ema_paired"] and meta["pair_tokens"]
+    raw = tmp_path / "raw.pt"
+    subprocess.run([sys.executable, str(TOOLS / "export_dit_ema.py"), "--raw", str(run), str(vae), str(raw)],
+                   check=True, capture_output=True, env=env)
+    rx, ex = torch.load(raw, weights_only=False), torch.load(out, weights_only=False)
+    assert rx["meta"]["weights"] == "raw" and rx["meta"]["val"] == hist[-1]["val_paired"]
+    model = torch.load(run / "ckpt.pt", weights_only=False)["model"]
+    assert all(torch.equal(v, model["dit." + k]) for k, v in rx["dit"].items())
+    assert any(not torch.equal(v, rx["dit"][k]) for k, v in ex["dit"].items())  # the EMA is another average
+    shipped = load_tool("ship_tiny").ship_shape_v2(vae, out, tmp_path / "shipped")
+    import yaml
+
+    cfg = yaml.safe_load((shipped / "hunyuan3d-dit-v2-1" / "config.yaml").read_text())
+    assert cfg["rpg"]["training"]["dit"]["steps"] == 3

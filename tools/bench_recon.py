@@ -75,10 +75,10 @@ def row_key(src: str, mode: str | None) -> str:
     return src if mode in (None, "none") else f"{src}+{mode}"
 
 
-def bench_object(rc: Path, views: str, sources: list[str], recon_weights: str | None,
-                 modes: tuple[str | None, ...] = (None,)) -> dict[str, dict]:
-    files = sorted(p for p in rc.iterdir() if p.suffix.lower() == ".png")
-    ids = parse_views(views, len(files))
+def canonical_gt(rc: Path, files: list[Path], ids: list[int], n: int = 50_000) -> tuple[torch.Tensor, np.ndarray]:
+    """The GT of one dataset object in the relative canonical frame of the chosen views (method.md §4: the
+    transforms.json cameras mapped by `dataset_cameras_to_canonical(ref_index=0)`, the frame `--gt-points`
+    and the VAE work in) -> (the views' cameras w2c `[V, 4, 4]` float64, `n` area-uniform surface samples)."""
     cams = load_transforms(rc / "transforms.json")
     by_name = {Path(f).name: i for i, f in enumerate(cams.files)}
     idx = [by_name[files[i].name] for i in ids]
@@ -86,7 +86,14 @@ def bench_object(rc: Path, views: str, sources: list[str], recon_weights: str | 
     v, f = load_mesh(rc / "mesh.ply")
     gt_world = yup_to_world(torch.from_numpy(np.asarray(v, np.float32))).double()
     gt_rel = (gt_world @ S[:3, :3].T.double() + S[:3, 3].double()).float().numpy()
-    gt_pts, _ = sample_surface(gt_rel, np.asarray(f), n=50_000, seed=0)
+    return w2c_can, sample_surface(gt_rel, np.asarray(f), n=n, seed=0)[0]
+
+
+def bench_object(rc: Path, views: str, sources: list[str], recon_weights: str | None,
+                 modes: tuple[str | None, ...] = (None,)) -> dict[str, dict]:
+    files = sorted(p for p in rc.iterdir() if p.suffix.lower() == ".png")
+    ids = parse_views(views, len(files))
+    w2c_can, gt_pts = canonical_gt(rc, files, ids)
     base = RunParams(images=tuple(str(files[i]) for i in ids), view_ids=tuple(ids),
                      **({"recon_weights": recon_weights} if recon_weights else {}))
     out = {}

@@ -126,9 +126,12 @@ def vae_tag(path: Path) -> str:
 
 
 @torch.no_grad()
-def quarter_turn_latents(vae: ShapeVAE, surf: np.ndarray, seed: int, scale: float, bf16: bool) -> torch.Tensor:
-    """One shape's surface samples [S, 6] -> posterior means of its 4 quarter turns about Y [4, T, C] * scale."""
-    pc, T_ = vae.config.pc_size, vae.config.num_latents
+def quarter_turn_latents(vae: ShapeVAE, surf: np.ndarray, seed: int, scale: float, bf16: bool,
+                         tokens: int | None = None) -> torch.Tensor:
+    """One shape's surface samples [S, 6] -> posterior means of its 4 quarter turns about Y [4, T, C] * scale,
+    T = `tokens` farthest-point queries (default the VAE's num_latents; half of it is what the pipeline's
+    pad/interp encode and invert)."""
+    pc, T_ = vae.config.pc_size, tokens or vae.config.num_latents
     rng = np.random.default_rng(seed)
     rows = C.surface_rows(surf[rng.choice(surf.shape[0], pc, replace=False)].astype(np.float32))
     turned, queries = [], []
@@ -144,11 +147,11 @@ def quarter_turn_latents(vae: ShapeVAE, surf: np.ndarray, seed: int, scale: floa
 
 
 def latent_table(vae: ShapeVAE, vae_file: Path, scale: float, geo: GeoSurface, cache_dir: Path, bf16: bool,
-                 log: Path, only: set[int] | None = None) -> dict[int, torch.Tensor]:
+                 log: Path, only: set[int] | None = None, tokens: int | None = None) -> dict[int, torch.Tensor]:
     """item -> [4, T, C] latents for the geo items (those in `only`, if given), computed in chunks of 50 and
-    cached (fp16) in cache_dir/<vae tag>/."""
+    cached (fp16) in cache_dir/<vae tag>/ (cache_dir/<vae tag>-t<tokens>/ for another token count)."""
     out: dict[int, torch.Tensor] = {}
-    d = cache_dir / vae_tag(vae_file)
+    d = cache_dir / (vae_tag(vae_file) + (f"-t{tokens}" if tokens else ""))
     items, seeds, surf = geo.cat["item"], geo.cat["seed"], geo.cat["surf"]
     order = np.argsort(items)
     if only is not None:
@@ -162,7 +165,7 @@ def latent_table(vae: ShapeVAE, vae_file: Path, scale: float, geo: GeoSurface, c
             if blob["items"].tolist() == items[idx].tolist():
                 out.update({int(i): z for i, z in zip(blob["items"].tolist(), blob["lat"])})
                 continue
-        lat = torch.stack([quarter_turn_latents(vae, surf[i], int(seeds[i]), scale, bf16) for i in idx]).half()
+        lat = torch.stack([quarter_turn_latents(vae, surf[i], int(seeds[i]), scale, bf16, tokens) for i in idx]).half()
         T.atomic_save({"items": torch.from_numpy(items[idx]), "lat": lat}, path)
         out.update({int(i): z for i, z in zip(items[idx].tolist(), lat)})
         C.log(log, f"latents: {len(out)}/{len(order)} shapes, {time.time() - t0:.0f} s")
@@ -208,6 +211,7 @@ def draw_t(n: int, gen: torch.Generator, mode: str = "uniform", mean: float = 0.
 
 VAL_KEYS = ("val", "val_ema", "val_ema_uncond")  # curve keys: raw, weight EMA, weight EMA with the context zeroed
 VAL_KEYS_PAIRED = ("val_paired", "val_ema_paired", "val_ema_paired_uncond")  # the same, targets paired
+HALF_SUFFIX = "_half"  # the weight EMA's conditional MSE on half-token latents (`--half-tokens` runs)
 
 
 def pair_tokens(x1: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
@@ -320,6 +324,10 @@ def main() -> None:
     ap.add_argument("--pair-tokens", action="store_const", const=True, default=None,
                     help="reorder each target latent's tokens onto its noise tokens (`pair_tokens`; a run keeps "
                          "its own). The val flow MSE stays unpaired: compare such runs by their samples")
+    ap.add_argument("--half-tokens", type=float, default=None,
+                    help="the share of steps whose targets are latents of half the tokens (the first T/2 farthest "
+                         "points), as the pipeline's pad/interp encode and invert them; a run keeps its own (0 "
+                         "before this option). A DiT that only saw T-token sets does not invert T/2-token ones")
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
     ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
@@ -363,6 +371,12 @@ def main() -> None:
     lat = latent_table(vae, a.vae, scale, geo, a.latents / "train", bf16, log, with_views)
     val_with_views = set(val_views.cat["item"][: a.val_shapes].tolist()) if len(val_views) else set()
     val_lat = latent_table(vae, a.vae, scale, val_geo, a.latents / "val", bf16, log, val_with_views)
+    half = int(vx["params"]["num_latents"]) // 2
+    lat_half = val_lat_half = None
+    if (a.half_tokens if a.half_tokens is not None else st.args.get("half_tokens") or 0.0) > 0:
+        lat_half = latent_table(vae, a.vae, scale, geo, a.latents / "train", bf16, log, with_views, tokens=half)
+        val_lat_half = latent_table(vae, a.vae, scale, val_geo, a.latents / "val", bf16, log, val_with_views,
+                                    tokens=half)
     del vae
     if a.prepare:
         C.log(log, f"prepared: {len(lat)} train and {len(val_lat)} val shapes' latents")
@@ -383,7 +397,8 @@ def main() -> None:
     C.log(log, f"size {a.size}: DiT {sum(p.numel() for p in model.dit.parameters()) / 1e6:.2f} M, conditioner "
                f"{sum(p.numel() for p in model.cond.parameters()) / 1e6:.2f} M; {len(rows)} train shapes with views, "
                f"{len(joined(val_views, val_lat)) if len(val_views) else 0} val; bf16 {bf16}")
-    for k, default in (("t_sampling", "uniform"), ("t_logit_mean", 0.0), ("t_logit_std", 1.0), ("pair_tokens", False)):
+    for k, default in (("t_sampling", "uniform"), ("t_logit_mean", 0.0), ("t_logit_std", 1.0), ("pair_tokens", False),
+                       ("half_tokens", 0.0)):
         if getattr(a, k) is None:  # a run keeps its own (runs before the option: uniform)
             setattr(a, k, default if st.args.get(k) is None else st.args[k])
         st.args[k] = getattr(a, k)
@@ -398,7 +413,8 @@ def main() -> None:
     st.args["best_metric"] = val_keys[0]
     C.log(log, f"flow times: {a.t_sampling}" + (f" (mean {a.t_logit_mean}, std {a.t_logit_std})"
                                                if a.t_sampling != "uniform" else "")
-          + ("; data tokens paired with the noise tokens" if a.pair_tokens else ""))
+          + ("; data tokens paired with the noise tokens" if a.pair_tokens else "")
+          + (f"; {a.half_tokens:.0%} of the steps on {half}-token latents" if a.half_tokens else ""))
     gen = torch.Generator().manual_seed(a.seed * 1000 + st.step)
     stop, timer = T.StopFlag(), T.Timer(a.minutes * 60, st.elapsed)
     title = f"DiT v2-{a.size}: flow-matching MSE"
@@ -408,7 +424,8 @@ def main() -> None:
             g["lr"] = T.lr_at_step(st.step, st.total, a.lr, st.args.get("warmup", 500))
         model.cond.requires_grad_(st.step >= frozen_until)  # no gradient: AdamW leaves it (and its decay) alone
         nv = int(np_rng.integers(1, MAX_VIEWS + 1))
-        imgs, rays, x1 = sample_condition(views.cat, rows[cursor.take(a.batch)], lat, nv, np_rng)
+        short = bool(a.half_tokens) and float(np_rng.random()) < a.half_tokens
+        imgs, rays, x1 = sample_condition(views.cat, rows[cursor.take(a.batch)], lat_half if short else lat, nv, np_rng)
         x0 = torch.randn(x1.shape, generator=gen)
         if a.pair_tokens:
             x1 = pair_tokens(x1, x0)
@@ -420,7 +437,7 @@ def main() -> None:
         st.step += 1
         ema = T.running_mean(ema, loss.item())
         if st.step % 25 == 0:
-            C.log(log, f"step {st.step} views {nv} loss {loss.item():.4f} ema {ema:.4f} "
+            C.log(log, f"step {st.step} views {nv} tokens {x1.shape[1]} loss {loss.item():.4f} ema {ema:.4f} "
                        f"lr {opt.param_groups[0]['lr']:.2e} {timer.elapsed():.0f}s")
         if st.step % a.val_every == 0 or st.step == st.total:
             entry = {"step": st.step, "wall_s": round(timer.elapsed(), 1), "train": ema}
@@ -432,6 +449,9 @@ def main() -> None:
                 averaged.load_state_dict(ema_w.state_dict_for(model))
                 entry[k_ema], entry[k_unc] = validate(averaged.dit, averaged.cond, val_views.cat, val_lat,
                                                       a.val_shapes, bf16, uncond=True, paired=a.pair_tokens)
+                if val_lat_half:  # monitored, not the best's criterion (full sets are what `random` generates)
+                    entry[k_ema + HALF_SUFFIX] = validate(averaged.dit, averaged.cond, val_views.cat, val_lat_half,
+                                                          a.val_shapes, bf16, paired=a.pair_tokens)
                 best, which = min((entry[k_raw], model), (entry[k_ema], averaged), key=lambda x: x[0])
                 if best < st.best_val:
                     st.best_val, st.best_step = best, st.step
@@ -466,7 +486,8 @@ def init_conditioner(model: Pair, opt: torch.optim.Optimizer, ema_w: T.WeightEMA
 def save(run: Path, model: Pair, opt, st: T.RunState, np_rng, title: str, ema_w: T.WeightEMA) -> None:
     """The run folder: ckpt.pt + optim.pt + curves, and ema.pt (tagged with the same step)."""
     ema_w.save(run / EMA_FILE, st.step)
-    T.save_run(run, model, opt, st, np_rng, title, keys=("train",) + VAL_KEYS + VAL_KEYS_PAIRED)
+    T.save_run(run, model, opt, st, np_rng, title, keys=("train",) + VAL_KEYS + VAL_KEYS_PAIRED
+               + tuple(k + HALF_SUFFIX for k in (VAL_KEYS[1], VAL_KEYS_PAIRED[1])))
 
 
 def export(model: Pair, params: dict, path: Path, a, vx: dict, st: T.RunState, timer: T.Timer, shapes: int,
