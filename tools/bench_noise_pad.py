@@ -15,7 +15,7 @@ with no alignment (CD-L1 as `rpg eval --no-align`, 50,000 samples each):
 and `head_drift` = |head − z_data| / |z_data| (0 when denoising returns the inverted tokens to the data). With
 `--init inv --tokens T/2` the roundtrip of T/2 tokens alone is measured (the head is the whole latent).
 
-Usage: python tools/bench_noise_pad.py DATASET [--weights DIR] [--init pad] [--tokens T] [--guidance W]
+Usage: python tools/bench_noise_pad.py DATASET [--weights DIR] [--init pad] [--tokens T] [--guidance W] [--steps 50]
            [--views 9,18,19,20] [--resolution 96] [--count N] [--json OUT]
 """
 
@@ -63,7 +63,7 @@ def bench_object(rc: Path, a, model) -> dict[str, float]:
     ids = parse_views(a.views, len(files))
     _, gt = canonical_gt(rc, files, ids)
     p = RunParams(images=tuple(str(files[i]) for i in ids), view_ids=tuple(ids), gt_points=str(rc / "mesh.ply"),
-                  init=a.init, tokens=a.tokens, guidance=a.guidance,
+                  init=a.init, tokens=a.tokens, guidance=a.guidance, steps=a.steps,
                   **({"weights": a.weights} if a.weights else {}))
     with tempfile.TemporaryDirectory() as tmp:
         art = run_pipeline(p, Path(tmp) / "w", until="denoise").artifacts
@@ -85,6 +85,7 @@ def main() -> None:
     ap.add_argument("--init", default="pad", choices=["pad", "interp", "inv"])
     ap.add_argument("--tokens", type=int, default=None, help="latent tokens T of generation (default the VAE's)")
     ap.add_argument("--guidance", type=float, default=None, help="default: the checkpoint's recommendation")
+    ap.add_argument("--steps", type=int, default=50, help="denoising and inversion steps (the pipeline's 50)")
     ap.add_argument("--views", default="9,18,19,20")
     ap.add_argument("--resolution", type=int, default=96)
     ap.add_argument("--count", type=int, default=None, help="the first N objects only")
@@ -104,7 +105,7 @@ def main() -> None:
     mean = {k: round(float(np.nanmean([r[k] for r in rows.values()])), 4) for k in PARTS + ("head_drift",)}
     print("mean", json.dumps(mean))
     if a.json:
-        a.json.write_text(json.dumps({"mean": mean, "objects": rows, "init": a.init, "tokens": a.tokens,
+        a.json.write_text(json.dumps({"mean": mean, "objects": rows, "init": a.init, "tokens": a.tokens, "steps": a.steps,
                                       "guidance": a.guidance, "weights": a.weights, "views": a.views}, indent=1))
 
 
