@@ -327,10 +327,12 @@ def main() -> None:
     ap.add_argument("--half-tokens", type=float, default=None,
                     help="the share of steps whose targets are latents of half the tokens (the first T/2 farthest "
                          "points), as the pipeline's pad/interp encode and invert them; a run keeps its own (0 "
-                         "before this option). A DiT that only saw T-token sets does not invert T/2-token ones")
+                         "before this option)")
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
     ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
+    if a.half_tokens is not None and not 0.0 <= a.half_tokens <= 1.0:
+        ap.error(f"--half-tokens: a share in [0, 1], got {a.half_tokens}")
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     run = a.run or T.CHECKPOINTS / f"dit_v2-{a.size}"
@@ -373,7 +375,9 @@ def main() -> None:
     val_lat = latent_table(vae, a.vae, scale, val_geo, a.latents / "val", bf16, log, val_with_views)
     half = int(vx["params"]["num_latents"]) // 2
     lat_half = val_lat_half = None
-    if (a.half_tokens if a.half_tokens is not None else st.args.get("half_tokens") or 0.0) > 0:
+    if a.half_tokens is None:  # a run keeps its own share (0 before the option)
+        a.half_tokens = st.args.get("half_tokens") or 0.0
+    if a.half_tokens > 0:
         lat_half = latent_table(vae, a.vae, scale, geo, a.latents / "train", bf16, log, with_views, tokens=half)
         val_lat_half = latent_table(vae, a.vae, scale, val_geo, a.latents / "val", bf16, log, val_with_views,
                                     tokens=half)
