@@ -180,6 +180,20 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     cfg = yaml.safe_load((out / "hunyuan3d-dit-v2-1" / "config.yaml").read_text())
     tr = cfg["rpg"]["training"]
     assert tr["generation"] == "v2" and tr["vae"]["steps"] == 7 and tr["dit"]["vae_tag"] == td.vae_tag(vae)
+    # the command line records measured pipeline defaults in the rpg block, which the pipeline reads
+    cli_out = tmp_path / "shipped_cli"
+    res = subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-v2", str(vae), str(export / "best.pt"),
+                          str(cli_out), "--set", "guidance=3", "--set", "decode_band=null", "--set", "cpu_dtype=fp32"],
+                         capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr
+    from rpg_cli.stages.model_configs import read_shape_config
+
+    summary = read_shape_config(str(cli_out))
+    assert (summary.guidance, summary.decode_band, summary.cpu_dtype) == (3.0, None, "fp32")
+    assert read_shape_config(str(out)).guidance == 5.0  # nothing recorded: Hunyuan3D-2.1's default
+    bad = subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-v2", str(vae), str(export / "best.pt"),
+                          str(tmp_path / "bad"), "--set", "steps=9"], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "KEY one of guidance" in bad.stderr and not (tmp_path / "bad").exists()
     other = tmp_path / "other.pt"
     _tiny_vae(other)
     torch.save({**torch.load(other, weights_only=False), "meta": {"step": 8}}, other)  # a different file

@@ -10,7 +10,7 @@ Training metadata goes in the `rpg:` block of config.yaml / config.json; `traini
 holds the same plus the eval figures written by tools/eval_tiny.py.
 `ship_shape_v2()` writes the v2 pair (tools/train_vae_v2.py and tools/train_dit_v2.py best exports).
 Usage: python tools/ship_tiny.py [shape|vggt|all]
-       python tools/ship_tiny.py shape-v2 runs/vae_v2-m/best.pt runs/dit_v2-m/best.pt [OUT]
+       python tools/ship_tiny.py shape-v2 runs/vae_v2-m/best.pt runs/dit_v2-m/best.pt [OUT] [--set guidance=3 ...]
 """
 
 from __future__ import annotations
@@ -160,6 +160,39 @@ def ship_shape_v2(vae_best: Path, dit_best: Path, out: Path = SHAPE_DIR, dtype: 
     return out
 
 
+RPG_DEFAULT_KEYS = ("guidance", "decode_band", "cpu_dtype")
+"""The measured pipeline defaults `shape-v2 --set` may record in the config's `rpg` block."""
+
+
+def _shape_v2_args(argv: list[str]):
+    """`shape-v2 VAE_BEST DIT_BEST [OUT] [--set guidance=3 --set decode_band=null --set cpu_dtype=fp32]`.
+
+    Values are read as YAML (`null`, numbers, strings); an unknown key or a value without `=` is an argparse
+    error (exit 2)."""
+    import argparse
+
+    import yaml
+
+    ap = argparse.ArgumentParser(prog="ship_tiny.py shape-v2")
+    ap.add_argument("vae", type=Path)
+    ap.add_argument("dit", type=Path)
+    ap.add_argument("out", type=Path, nargs="?", default=SHAPE_DIR)
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help=f"a measured default for the config's rpg block, one of {', '.join(RPG_DEFAULT_KEYS)}")
+    args = ap.parse_args(argv)
+    for path in (args.vae, args.dit):
+        if not path.is_file():
+            ap.error(f"{path}: no such export (a tools/train_vae_v2.py / train_dit_v2.py best.pt or export_dit_ema.py file)")
+    extra = {}
+    for item in args.sets:
+        key, eq, value = item.partition("=")
+        if not eq or key not in RPG_DEFAULT_KEYS:
+            ap.error(f"--set {item!r}: expected KEY=VALUE with KEY one of {', '.join(RPG_DEFAULT_KEYS)}")
+        extra[key] = yaml.safe_load(value)
+    args.rpg_extra = extra or None
+    return args
+
+
 def _tag(path: Path) -> str:
     import hashlib
 
@@ -203,8 +236,9 @@ def ship_vggt(export: Path | None = None, out: Path = VGGT_DIR) -> Path:
 
 if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "all"
-    if what == "shape-v2":  # ship_tiny.py shape-v2 VAE_BEST DIT_BEST [OUT]
-        ship_shape_v2(Path(sys.argv[2]), Path(sys.argv[3]), Path(sys.argv[4]) if len(sys.argv) > 4 else SHAPE_DIR)
+    if what == "shape-v2":  # ship_tiny.py shape-v2 VAE_BEST DIT_BEST [OUT] [--set KEY=VALUE ...]
+        args = _shape_v2_args(sys.argv[2:])
+        ship_shape_v2(args.vae, args.dit, args.out, rpg_extra=args.rpg_extra)
         sys.exit(0)
     if what in ("shape", "all"):
         ship_shape()
