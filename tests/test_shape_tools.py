@@ -194,6 +194,11 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     bad = subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-v2", str(vae), str(export / "best.pt"),
                           str(tmp_path / "bad"), "--set", "steps=9"], capture_output=True, text=True, env=env)
     assert bad.returncode == 2 and "KEY one of guidance" in bad.stderr and not (tmp_path / "bad").exists()
+    for wrong, says in (("decode_band=-1", "decode_band"), ("cpu_dtype=fp8", "cpu_dtype"), ("guidance=high", "guidance")):
+        bad = subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-v2", str(vae), str(export / "best.pt"),
+                              str(tmp_path / "bad"), "--set", wrong], capture_output=True, text=True, env=env)
+        assert bad.returncode == 2 and says in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+        assert not (tmp_path / "bad").exists()
     other = tmp_path / "other.pt"
     _tiny_vae(other)
     torch.save({**torch.load(other, weights_only=False), "meta": {"step": 8}}, other)  # a different file

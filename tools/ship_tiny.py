@@ -167,8 +167,8 @@ RPG_DEFAULT_KEYS = ("guidance", "decode_band", "cpu_dtype")
 def _shape_v2_args(argv: list[str]):
     """`shape-v2 VAE_BEST DIT_BEST [OUT] [--set guidance=3 --set decode_band=null --set cpu_dtype=fp32]`.
 
-    Values are read as YAML (`null`, numbers, strings); an unknown key or a value without `=` is an argparse
-    error (exit 2)."""
+    Values are read as YAML (`null`, numbers, strings) and checked as the pipeline checks them; an unknown key, a
+    value without `=` or a value the pipeline would refuse is an argparse error (exit 2)."""
     import argparse
 
     import yaml
@@ -189,6 +189,17 @@ def _shape_v2_args(argv: list[str]):
         if not eq or key not in RPG_DEFAULT_KEYS:
             ap.error(f"--set {item!r}: expected KEY=VALUE with KEY one of {', '.join(RPG_DEFAULT_KEYS)}")
         extra[key] = yaml.safe_load(value)
+    try:  # the pipeline's own checks of these keys, before anything is written
+        from rpg_cli.errors import WeightsError
+        from rpg_cli.stages.model_configs import _cpu_dtype, _decode_band
+
+        if "guidance" in extra and (isinstance(extra["guidance"], bool) or not isinstance(extra["guidance"], (int, float))
+                                    or not extra["guidance"] > 0):
+            raise WeightsError(f"--set: rpg.guidance must be a positive number, got {extra['guidance']!r}")
+        _decode_band(extra.get("decode_band"), Path("--set"))
+        _cpu_dtype(extra.get("cpu_dtype"), Path("--set"))
+    except WeightsError as e:
+        ap.error(str(e))
     args.rpg_extra = extra or None
     return args
 
