@@ -60,15 +60,30 @@ def main() -> None:
         module.register_forward_pre_hook(pre)
         module.register_forward_hook(post)
 
+    def hook_shape(shape) -> None:
+        hook("dit", shape.dit)
+        hook("dino", shape.conditioner.main_image_encoder)
+        hook("vae.encoder", shape.vae.encoder)
+        hook("vae.trunk", shape.vae.transformer)
+        hook("vae.geo_decoder", shape.vae.geo_decoder)
+
+    def hooked(load, attach):
+        """`load` that attaches the timing hooks to every model it returns, once: the context keeps one
+        network family in memory at a time, so the pipeline reloads the shape model after CA-VGGT ran
+        and a model hooked before the run would time nothing."""
+
+        def wrapped():
+            model = load()
+            if not getattr(model, "_bench_hooked", False):
+                attach(model)
+                model._bench_hooked = True
+            return model
+
+        return wrapped
+
     ctx = StageContext(params=params, device="cpu")
-    shape = ctx.shape_model()
-    recon = ctx.recon_model()
-    hook("dit", shape.dit)
-    hook("dino", shape.conditioner.main_image_encoder)
-    hook("vae.encoder", shape.vae.encoder)
-    hook("vae.trunk", shape.vae.transformer)
-    hook("vae.geo_decoder", shape.vae.geo_decoder)
-    hook("ca-vggt", recon)
+    ctx.shape_model = hooked(ctx.shape_model, hook_shape)
+    ctx.recon_model = hooked(ctx.recon_model, lambda recon: hook("ca-vggt", recon))
 
     work = Path(tempfile.mkdtemp(prefix="rpg-bench-"))
     try:
@@ -99,7 +114,7 @@ def main() -> None:
     for r in cold.records:
         print(f"{r.stage:<12} {r.seconds:8.2f} {r.nfe:5d}")
     total_net = sum(net_time.values())
-    print(f"cold run            {cold_s:8.2f} s   (target ≤ 60 s)")
+    print(f"cold run            {cold_s:8.2f} s   (budget ≤ 30 s, README command cold)")
     print(f"cached rerun        {warm_s:8.2f} s   in-process; CLI incl. start-up {cli_cached_s:.2f} s (target ≤ 5 s)")
     print(f"peak RSS            {peak_mb:8.0f} MB  (target ≤ 2048 MB)")
     print("network time        " + ", ".join(f"{k} {v:.2f}s" for k, v in sorted(net_time.items())))

@@ -1,0 +1,103 @@
+"""Why are the silhouette cameras wrong? The search, or the objective?
+
+`--mask-refine hull` takes its cameras from `solve_orbit_poses`: the orbit cameras of least silhouette coherence
+cost (plus its elevation prior). Where they are far from the truth, either the search missed a better minimum
+(the true cameras cost less than the solution: more or better hypotheses would find them) or the objective is
+ambiguous (the true cameras cost as much or more: no search can tell them apart from the masks alone).
+
+For every `<object>/render_cond/` of a dataset folder, the pipeline runs up to `reconstruct` on `--views` with
+`--mask-refine hull`; on the same problem as the solver's (the reconstruct stage's masks, boundary pixels and
+framing), `camera_coherence_cost` scores the solution's cameras and the dataset's (transforms.json, mapped to the
+canonical frame and into the masks' pixels). Per object: the two costs (robust pixels, without the prior), the
+solution's median relative rotation error over view pairs (gauge-free) and the verdict:
+
+    ok         relative error ≤ `--ok-deg`
+    search     wrong, and the true cameras cost less than the solution (a search failure)
+    ambiguous  wrong, and the true cameras cost as much or more (the masks do not decide)
+
+Usage: python tools/bench_orbit_cost.py DATASET [--views 9,18,19,20] [--ok-deg 20] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rpg_cli.geometry.silhouette_poses import camera_coherence_cost, framing_cameras, make_problem
+from rpg_cli.pipeline import RunParams, run_pipeline
+from rpg_cli.views import parse_views
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_recon import relative_rotation_errors_deg  # noqa: E402  (tools/ is not a package)
+
+
+def gt_cameras(params: RunParams, seg) -> tuple[torch.Tensor, torch.Tensor]:
+    """The dataset's cameras of the run's views: canonical w2c `[V, 4, 4]`, intrinsics in the masks' pixels."""
+    from rpg_cli.stages.reconstruct import _gt_cameras
+
+    return _gt_cameras(params, seg)
+
+
+def centre_distance(w2c: torch.Tensor) -> torch.Tensor:
+    R, t = w2c[:, :3, :3], w2c[:, :3, 3]
+    return (-(R.transpose(1, 2) @ t[..., None])[..., 0]).norm(dim=-1)
+
+
+def score_object(rc: Path, views: str, ok_deg: float) -> dict:
+    files = sorted(p for p in rc.iterdir() if p.suffix.lower() == ".png")
+    ids = parse_views(views, len(files))
+    params = RunParams(images=tuple(str(files[i]) for i in ids), view_ids=tuple(ids), mask_refine="hull")
+    with tempfile.TemporaryDirectory() as tmp:
+        res = run_pipeline(params, Path(tmp) / "w", until="reconstruct")
+        seg, rec = res.artifacts["segment"], res.artifacts["reconstruct"]
+        masks = torch.from_numpy(np.asarray(seg["recon_masks"], bool))
+        H, W = masks.shape[-2:]
+        K0, dist = framing_cameras(seg["original_sizes"], seg["recon_boxes"], (H, W))
+        prob = make_problem(masks, K0, dist)
+        w2c_gt, K_gt = gt_cameras(params, seg)
+        w2c_sol = torch.from_numpy(np.asarray(rec["w2c"], np.float64))
+        K_sol = torch.from_numpy(np.asarray(rec["intrinsics"], np.float64))
+    with torch.no_grad():
+        cost = camera_coherence_cost(prob, torch.stack([w2c_sol, w2c_gt]), torch.stack([K_sol, K_gt]),
+                                     torch.stack([centre_distance(w2c_sol), centre_distance(w2c_gt)]))
+    rel = float(np.median(relative_rotation_errors_deg(w2c_sol.numpy(), w2c_gt.numpy())))
+    c_sol, c_gt = float(cost[0]), float(cost[1])
+    verdict = "ok" if rel <= ok_deg else "search" if c_gt < c_sol else "ambiguous"
+    return {"cost_solution_px": c_sol, "cost_gt_px": c_gt, "rel_rot_err_median_deg": rel, "verdict": verdict}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--views", default="9,18,19,20")
+    ap.add_argument("--ok-deg", type=float, default=20.0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    objects = sorted(p.parent for p in a.dataset.glob("*/render_cond/transforms.json"))
+    if not objects:
+        sys.exit(f"error: {a.dataset}: no <object>/render_cond/transforms.json")
+    rows = {}
+    for rc in objects:
+        name = rc.parent.name
+        rows[name] = r = score_object(rc, a.views, a.ok_deg)
+        print(f"{name:28s} cost solution {r['cost_solution_px']:6.3f} px  true {r['cost_gt_px']:6.3f} px  "
+              f"rel rot {r['rel_rot_err_median_deg']:6.1f} deg  {r['verdict']}", flush=True)
+    counts = {v: sum(r["verdict"] == v for r in rows.values()) for v in ("ok", "search", "ambiguous")}
+    print(f"{len(rows)} objects: " + ", ".join(f"{k} {n}" for k, n in counts.items())
+          + f"; median cost solution {np.median([r['cost_solution_px'] for r in rows.values()]):.3f} px, "
+          f"true {np.median([r['cost_gt_px'] for r in rows.values()]):.3f} px")
+    if a.json:
+        a.json.write_text(json.dumps({"views": a.views, "ok_deg": a.ok_deg, "counts": counts, "objects": rows},
+                                     indent=1))
+
+
+if __name__ == "__main__":
+    main()
