@@ -15,7 +15,11 @@ solution's median relative rotation error over view pairs (gauge-free) and the v
     search     wrong, and the true cameras cost less than the solution (a search failure)
     ambiguous  wrong, and the true cameras cost as much or more (the masks do not decide)
 
-Usage: python tools/bench_orbit_cost.py DATASET [--views 9,18,19,20] [--ok-deg 20] [--json OUT]
+`--solver KEY=VALUE` (repeatable; keyword arguments of `solve_orbit_poses`, e.g. `keep=8 rank_pixels=None`, the
+version-3 search) solves the same problem here instead, from the same start as the stage (the network's cameras
+of a `--mask-refine none` run): a search variant is scored without changing the package.
+
+Usage: python tools/bench_orbit_cost.py DATASET [--views 9,18,19,20] [--ok-deg 20] [--solver K=V ...] [--json OUT]
 """
 
 from __future__ import annotations
@@ -29,7 +33,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rpg_cli.geometry.silhouette_poses import camera_coherence_cost, framing_cameras, make_problem
+from rpg_cli.geometry.silhouette_poses import (camera_coherence_cost, framing_cameras, make_problem, orbit_from_w2c,
+                                               solve_orbit_poses)
 from rpg_cli.pipeline import RunParams, run_pipeline
 from rpg_cli.views import parse_views
 
@@ -49,10 +54,11 @@ def centre_distance(w2c: torch.Tensor) -> torch.Tensor:
     return (-(R.transpose(1, 2) @ t[..., None])[..., 0]).norm(dim=-1)
 
 
-def score_object(rc: Path, views: str, ok_deg: float) -> dict:
+def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None) -> dict:
     files = sorted(p for p in rc.iterdir() if p.suffix.lower() == ".png")
     ids = parse_views(views, len(files))
-    params = RunParams(images=tuple(str(files[i]) for i in ids), view_ids=tuple(ids), mask_refine="hull")
+    params = RunParams(images=tuple(str(files[i]) for i in ids), view_ids=tuple(ids),
+                       mask_refine="none" if solver is not None else "hull")
     with tempfile.TemporaryDirectory() as tmp:
         res = run_pipeline(params, Path(tmp) / "w", until="reconstruct")
         seg, rec = res.artifacts["segment"], res.artifacts["reconstruct"]
@@ -63,6 +69,10 @@ def score_object(rc: Path, views: str, ok_deg: float) -> dict:
         w2c_gt, K_gt = gt_cameras(params, seg)
         w2c_sol = torch.from_numpy(np.asarray(rec["w2c"], np.float64))
         K_sol = torch.from_numpy(np.asarray(rec["intrinsics"], np.float64))
+    if solver is not None:  # the stage's solve, from the network's cameras, with the given arguments
+        az, el, _ = orbit_from_w2c(w2c_sol)
+        sol = solve_orbit_poses(masks, K0, dist, starts=torch.stack([az, el], -1)[None], **solver)
+        w2c_sol, K_sol = sol.w2c, sol.K
     with torch.no_grad():
         cost = camera_coherence_cost(prob, torch.stack([w2c_sol, w2c_gt]), torch.stack([K_sol, K_gt]),
                                      torch.stack([centre_distance(w2c_sol), centre_distance(w2c_gt)]))
@@ -78,16 +88,33 @@ def main() -> None:
     ap.add_argument("--views", default="9,18,19,20")
     ap.add_argument("--ok-deg", type=float, default=20.0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--solver", nargs="+", default=None, metavar="KEY=VALUE",
+                    help="solve_orbit_poses keyword arguments (Python literals), e.g. keep=8 rank_pixels=None")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    solver = None
+    if a.solver is not None:
+        import ast
+        import inspect
+
+        known = set(inspect.signature(solve_orbit_poses).parameters) - {"masks", "K", "dist", "starts"}
+        solver = {}
+        for item in a.solver:
+            key, sep, value = item.partition("=")
+            if not sep or key not in known:
+                ap.error(f"--solver {item}: KEY=VALUE with KEY one of {', '.join(sorted(known))}")
+            try:
+                solver[key] = ast.literal_eval(value)
+            except (ValueError, SyntaxError):
+                ap.error(f"--solver {item}: the value must be a Python literal")
     objects = sorted(p.parent for p in a.dataset.glob("*/render_cond/transforms.json"))
     if not objects:
         sys.exit(f"error: {a.dataset}: no <object>/render_cond/transforms.json")
     rows = {}
     for rc in objects:
         name = rc.parent.name
-        rows[name] = r = score_object(rc, a.views, a.ok_deg)
+        rows[name] = r = score_object(rc, a.views, a.ok_deg, solver)
         print(f"{name:28s} cost solution {r['cost_solution_px']:6.3f} px  true {r['cost_gt_px']:6.3f} px  "
               f"rel rot {r['rel_rot_err_median_deg']:6.1f} deg  {r['verdict']}", flush=True)
     counts = {v: sum(r["verdict"] == v for r in rows.values()) for v in ("ok", "search", "ambiguous")}
@@ -95,8 +122,8 @@ def main() -> None:
           + f"; median cost solution {np.median([r['cost_solution_px'] for r in rows.values()]):.3f} px, "
           f"true {np.median([r['cost_gt_px'] for r in rows.values()]):.3f} px")
     if a.json:
-        a.json.write_text(json.dumps({"views": a.views, "ok_deg": a.ok_deg, "counts": counts, "objects": rows},
-                                     indent=1))
+        a.json.write_text(json.dumps({"views": a.views, "ok_deg": a.ok_deg, "solver": solver, "counts": counts,
+                                      "objects": rows}, indent=1))
 
 
 if __name__ == "__main__":
