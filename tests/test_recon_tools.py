@@ -297,3 +297,16 @@ def test_canonical_rows_keep_the_shapes_under_the_ratio():
             return 4
 
     assert tv.canonical_rows(D(), 1.1).tolist() == [0, 2] and tv.canonical_rows(D(), 0).tolist() == [0, 1, 2, 3]
+
+
+def test_orbit_cost_tells_a_search_failure_from_a_found_camera_set():
+    # the shipped chair: the version-4 search finds its cameras; the version-3 search (survivors ranked by
+    # tangency, 8 kept) does not, though the true cameras are more coherent than what it returns
+    boc = _tool("bench_orbit_cost")
+    rc = Path(__file__).resolve().parents[1] / "examples" / "chair_200001" / "render_cond"
+    found = boc.score_object(rc, "9,18,19,20", 20.0)
+    assert found["verdict"] == "ok" and found["rel_rot_err_median_deg"] < 10.0
+    old = boc.score_object(rc, "9,18,19,20", 20.0, solver={"keep": 8, "rank_pixels": None})
+    assert old["verdict"] == "search", old
+    assert old["cost_gt_px"] < old["cost_solution_px"]
+    assert found["cost_solution_px"] <= old["cost_solution_px"]
