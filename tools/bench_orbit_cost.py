@@ -35,23 +35,13 @@ import torch
 
 from rpg_cli.geometry.silhouette_poses import (camera_coherence_cost, framing_cameras, make_problem, orbit_from_w2c,
                                                solve_orbit_poses)
+from rpg_cli.geometry.cameras import camera_centers
 from rpg_cli.pipeline import RunParams, run_pipeline
+from rpg_cli.stages.reconstruct import _gt_cameras  # the dataset's cameras exactly as --gt-cameras maps them
 from rpg_cli.views import parse_views
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_recon import relative_rotation_errors_deg  # noqa: E402  (tools/ is not a package)
-
-
-def gt_cameras(params: RunParams, seg) -> tuple[torch.Tensor, torch.Tensor]:
-    """The dataset's cameras of the run's views: canonical w2c `[V, 4, 4]`, intrinsics in the masks' pixels."""
-    from rpg_cli.stages.reconstruct import _gt_cameras
-
-    return _gt_cameras(params, seg)
-
-
-def centre_distance(w2c: torch.Tensor) -> torch.Tensor:
-    R, t = w2c[:, :3, :3], w2c[:, :3, 3]
-    return (-(R.transpose(1, 2) @ t[..., None])[..., 0]).norm(dim=-1)
 
 
 def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None) -> dict:
@@ -66,7 +56,7 @@ def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None
         H, W = masks.shape[-2:]
         K0, dist = framing_cameras(seg["original_sizes"], seg["recon_boxes"], (H, W))
         prob = make_problem(masks, K0, dist)
-        w2c_gt, K_gt = gt_cameras(params, seg)
+        w2c_gt, K_gt = _gt_cameras(params, seg)  # canonical w2c, intrinsics in the masks' pixels
         w2c_sol = torch.from_numpy(np.asarray(rec["w2c"], np.float64))
         K_sol = torch.from_numpy(np.asarray(rec["intrinsics"], np.float64))
     if solver is not None:  # the stage's solve, from the network's cameras, with the given arguments
@@ -75,7 +65,8 @@ def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None
         w2c_sol, K_sol = sol.w2c, sol.K
     with torch.no_grad():
         cost = camera_coherence_cost(prob, torch.stack([w2c_sol, w2c_gt]), torch.stack([K_sol, K_gt]),
-                                     torch.stack([centre_distance(w2c_sol), centre_distance(w2c_gt)]))
+                                     torch.stack([camera_centers(w2c_sol).norm(dim=-1),
+                                                  camera_centers(w2c_gt).norm(dim=-1)]))
     rel = float(np.median(relative_rotation_errors_deg(w2c_sol.numpy(), w2c_gt.numpy())))
     c_sol, c_gt = float(cost[0]), float(cost[1])
     verdict = "ok" if rel <= ok_deg else "search" if c_gt < c_sol else "ambiguous"
@@ -110,7 +101,8 @@ def main() -> None:
                 ap.error(f"--solver {item}: the value must be a Python literal")
     objects = sorted(p.parent for p in a.dataset.glob("*/render_cond/transforms.json"))
     if not objects:
-        sys.exit(f"error: {a.dataset}: no <object>/render_cond/transforms.json")
+        print(f"error: {a.dataset}: no <object>/render_cond/transforms.json", file=sys.stderr)
+        sys.exit(2)
     rows = {}
     for rc in objects:
         name = rc.parent.name
