@@ -337,3 +337,32 @@ def test_mask_refinement_default_follows_the_recon_checkpoint(base, random_model
     read_recon_config.cache_clear()
     with pytest.raises(RpgError, match="mask_refine"):
         run_pipeline(replace(base, recon_weights=str(rec)), tmp_path / "w3", until="reconstruct")
+
+
+def test_hull_clip_keeps_the_mesh_inside_the_masks_cones(base, tmp_path):
+    """With cameras from the masks (`--mask-refine hull`) the extracted solid is clipped to their visual hull:
+    every vertex lies inside every view's cone (within a grid cell); `--no-hull-clip` and the network's own
+    cameras (`--mask-refine none`) leave the decoded field alone, and only the extract stage is recomputed."""
+    from rpg_cli.geometry.carving import signed_mask_distance, visual_hull_sdf
+    from rpg_cli.stages.extract import clips_to_hull
+
+    hull = replace(base, mask_refine="hull", init="random", octree_resolution=48, color="none")
+    wd = tmp_path / "w"
+    clipped = run_pipeline(hull, wd)
+    assert clipped.artifacts["extract"].header["params"]["hull_clip"]["margin_px"] == 1.0
+    assert clipped.artifacts["extract"].header["meta"]["hull_clipped"] is True
+    free = run_pipeline(replace(hull, hull_clip=False), wd)
+    assert computed(free) == ["extract"] and free.artifacts["extract"].header["params"]["hull_clip"] is False
+    rec, seg = clipped.artifacts["reconstruct"], clipped.artifacts["segment"]
+    sd = signed_mask_distance(torch.from_numpy(np.asarray(seg["recon_masks"], bool)))
+    w2c, K = (torch.from_numpy(np.asarray(rec[k])) for k in ("w2c", "intrinsics"))
+    cell = 2.02 / 48
+    inside = [visual_hull_sdf(torch.from_numpy(np.asarray(r.artifacts["extract"]["vertices"])), sd, w2c, K)
+              for r in (clipped, free)]
+    assert float(inside[0].min()) > -cell - 6.0 / float(K[:, 0, 0].min())  # a cell, and the 1-pixel margin at depth ≤ 6
+    assert float(inside[1].min()) < -3 * cell  # random weights' solid spills far over the masks unclipped
+    assert not clips_to_hull(replace(hull, mask_refine="none"))
+    assert clips_to_hull(replace(hull, mask_refine="none", gt_cameras="transforms.json"))
+    none = run_pipeline(replace(hull, mask_refine="none"), tmp_path / "n", until="extract")
+    assert none.artifacts["extract"].header["params"]["hull_clip"] is False
+    assert set(none.artifacts["extract"].header["inputs"]) == {"denoise"}

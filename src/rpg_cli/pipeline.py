@@ -137,6 +137,9 @@ class RunParams:
     """Test-time use of the masks in reconstruct: none | cameras (principal points from the crops,
     cameras refined to silhouette consistency) | carve (also drop points outside other views' masks) | hull
     (cameras from the silhouettes, points from the visual hull; one view: its mask inflated into a solid)."""
+    hull_clip: bool = True
+    """Intersect the generated solid with the visual hull of the input masks where the run's cameras agree
+    with them (solved or refined from the masks, or the dataset's); never with a network's own cameras."""
     keep_floaters: bool = False
     """Keep small disconnected mesh fragments."""
     max_faces: int | None = None

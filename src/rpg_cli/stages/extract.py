@@ -1,5 +1,11 @@
 """8. extract: latents → SDF (positive inside) on the grid over [-1.01, 1.01]³, decoded coarse-to-fine
-near the surface, then marching cubes at 0; small floating fragments removed, optional decimation."""
+near the surface, then marching cubes at 0; small floating fragments removed, optional decimation.
+
+Where the run's cameras agree with its masks (`clips_to_hull`), the decoded field is intersected with the
+masks' visual hull, min(SDF, `HULL_SLOPE` · hull(X)) (`geometry.carving`): the surface a view saw lies in its
+silhouette's cone, so whatever the shape model's prior puts outside a cone (a wider seat, a limb the views do
+not show) is cut away, and a solid inside every cone is unchanged. The clipped field is what the
+hierarchical decoding refines, so the cut is as fine as the grid."""
 
 from __future__ import annotations
 
@@ -13,10 +19,36 @@ from rpg_cli.stages.common import StageContext, StageOutput
 
 FLOATER_FRACTION = 0.02
 """Components with fewer than this fraction of the faces are floaters."""
+HULL_SLOPE = 20.0
+"""Field units per world unit of the visual hull's distance where it clips the decoded field: about the
+slope of rpg-tiny's SDF logits across the surface, so that the hierarchical decoding's band (in field units)
+spans a few coarse cells on either side of a cut, as it does about the decoded surface."""
+HULL_MARGIN_PX = 1.0
+"""The silhouettes are widened by this many pixels before they clip: the tolerance of the visual hull that
+`--mask-refine hull` places its points in (`hull_depth_interval`: within a pixel of every other mask), so the
+clip never cuts into the reconstruction it generated from."""
+HULL_KEEP_MIN = 0.5
+"""Clipping is skipped when it would keep less than this fraction of the solid (counted on a coarse grid,
+`HULL_CHECK_RESOLUTION`): then the cameras and the generated shape disagree, and the hull would cut the
+object apart."""
+HULL_CHECK_RESOLUTION = 32
+"""The grid on which `HULL_KEEP_MIN` is checked (33³ decoder queries)."""
+CAMERAS_FROM_MASKS = ("hull", "cameras", "carve")
+"""`--mask-refine` modes whose cameras are solved or refined to agree with the masks."""
+
+
+def clips_to_hull(p) -> bool:
+    """Whether this run's solid is clipped to the visual hull of its masks (`--hull-clip`, the default): only
+    where the cameras agree with the masks: solved or refined from them (`--mask-refine hull|cameras|carve`)
+    or the dataset's (`--gt-cameras`, `--gt-points`). A network's own cameras (`--mask-refine none`) can be far
+    off, and a hull built with them would cut the object apart; a user's cloud (`rpg invert`) has no masks."""
+    if not p.hull_clip or p.cloud is not None or not p.images:
+        return False
+    return bool(p.gt_cameras or p.gt_points or p.mask_refine in CAMERAS_FROM_MASKS)
 
 
 def inputs(p) -> tuple[str, ...]:
-    return ("denoise",)
+    return ("denoise", "segment", "reconstruct") if clips_to_hull(p) else ("denoise",)
 
 
 def params(p, ctx: StageContext) -> dict[str, Any]:
@@ -26,6 +58,8 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
         "octree_resolution": p.octree_resolution,
         "band": shape_config(ctx).decode_band,
         "hierarchical": p.hierarchical,
+        "hull_clip": ({"margin_px": HULL_MARGIN_PX, "slope": HULL_SLOPE, "keep_min": HULL_KEEP_MIN,
+                       "check_resolution": HULL_CHECK_RESOLUTION} if clips_to_hull(p) else False),
         "bounds": 1.01,
         "level": 0.0,
         "keep_floaters": p.keep_floaters,
@@ -37,8 +71,48 @@ def weights(p, ctx: StageContext) -> dict[str, str]:
     return {"shape": ctx.identity("shape"), "shape_dtype": ctx.dtype("shape")}
 
 
-def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[str, Any]):
-    """DiT-space latents `[T, C]` → (vertices [V, 3], faces [F, 3], decoder queries)."""
+def hull_field(masks: np.ndarray, w2c: np.ndarray, K: np.ndarray, margin_px: float = HULL_MARGIN_PX):
+    """The visual hull of `masks [V, H, W]` seen by cameras `w2c [V, 4, 4]`, `K [V, 3, 3]` (mask pixels) as a
+    function points `[..., 3]` → signed distance `[...]` (world units, positive inside; `geometry.carving`)."""
+    from rpg_cli.geometry.carving import signed_mask_distance, visual_hull_sdf
+
+    sd = signed_mask_distance(torch.from_numpy(np.asarray(masks, bool)))
+    w2c_t, K_t = torch.as_tensor(np.asarray(w2c, np.float64)), torch.as_tensor(np.asarray(K, np.float64))
+
+    def hull(X: torch.Tensor) -> torch.Tensor:
+        return visual_hull_sdf(X.reshape(-1, 3).cpu(), sd, w2c_t, K_t, margin_px=margin_px).reshape(X.shape[:-1])
+
+    return hull
+
+
+def hull_clipped(sdf_fn, hull, slope: float = HULL_SLOPE):
+    """`sdf_fn` (points `[..., 3]` → values `[...]`, positive inside) intersected with `hull` (`hull_field`):
+    min(sdf, slope · hull)."""
+
+    def clipped(X: torch.Tensor) -> torch.Tensor:
+        y = sdf_fn(X)
+        return torch.minimum(y, (slope * hull(X)).to(y.device, y.dtype))
+
+    return clipped
+
+
+def hull_kept_fraction(sdf_fn, hull, resolution: int, bounds: float, batch_size: int) -> float:
+    """The fraction of the solid's grid points (sdf > 0, on a `resolution` grid over ±`bounds`) inside the hull (1.0 when
+    the field has no inside there)."""
+    from rpg_cli.mesh.volume import decode_dense, grid_points
+
+    grid = decode_dense(sdf_fn, resolution, bounds=bounds, batch_size=batch_size).grid.reshape(-1)
+    inside = grid > 0
+    if not bool(inside.any()):
+        return 1.0
+    pts = grid_points(resolution, bounds).reshape(-1, 3)[inside]
+    return float((hull(pts) > 0).double().mean())
+
+
+def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[str, Any], hull=None):
+    """DiT-space latents `[T, C]` → (vertices [V, 3], faces [F, 3], decoder queries, clip report). `hull`:
+    (masks, w2c, K) of the views whose visual hull clips the field (`hull_clipped`; skipped when it would keep
+    less than `HULL_KEEP_MIN` of the solid), or None; the report gives the kept fraction and whether it clipped."""
     from rpg_cli.mesh.budget import decode_batch_size
     from rpg_cli.mesh.marching import decimate, extract_mesh, remove_floaters
     from rpg_cli.mesh.volume import decode_dense, decode_hierarchical
@@ -54,6 +128,13 @@ def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[s
     cfg = vae.config
     batch = decode_batch_size(ctx.device, cfg.width // cfg.geo_decoder_downsample_ratio,
                               cfg.heads // cfg.geo_decoder_downsample_ratio, tokens.shape[1], tokens.element_size())
+    clip: dict[str, Any] = {}
+    if hull is not None:
+        field = hull_field(*hull)
+        kept = hull_kept_fraction(fn, field, min(R, HULL_CHECK_RESOLUTION), params["bounds"], batch)
+        clip = {"hull_kept": round(kept, 4), "hull_clipped": kept >= HULL_KEEP_MIN}
+        if clip["hull_clipped"]:
+            fn = hull_clipped(fn, field)
     if params["hierarchical"]:
         vol = decode_hierarchical(fn, R, bounds=params["bounds"], level=params["level"], band=params.get("band", 0.95),
                                   batch_size=batch)
@@ -64,13 +145,17 @@ def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[s
         v, f = remove_floaters(v, f, keep=FLOATER_FRACTION)
     if params["max_faces"]:
         v, f = decimate(v, f, int(params["max_faces"]))
-    return v, f, vol.num_queries
+    return v, f, vol.num_queries, clip
 
 
 def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, Any]) -> StageOutput:
     z = torch.from_numpy(np.asarray(inputs["denoise"]["z_data"], np.float32))
-    v, f, queries = latents_to_mesh(ctx, z, params)
+    hull = None
+    if params.get("hull_clip"):
+        rec = inputs["reconstruct"]
+        hull = (inputs["segment"]["recon_masks"], rec["w2c"], rec["intrinsics"])
+    v, f, queries, clip = latents_to_mesh(ctx, z, params, hull=hull)
     return StageOutput(
         arrays={"vertices": v.numpy().astype(np.float32), "faces": f.numpy().astype(np.int64)},
-        meta={"decoder_queries": int(queries), "faces": int(f.shape[0])},
+        meta={"decoder_queries": int(queries), "faces": int(f.shape[0]), **clip},
     )

@@ -38,6 +38,6 @@ def decode_mesh_points(ctx: StageContext, z: torch.Tensor, n: int = 20_000) -> n
 
     params = {"octree_resolution": 96, "hierarchical": False, "band": 0.95, "bounds": 1.01, "level": 0.0,
               "keep_floaters": False, "max_faces": None}
-    v, f, _ = latents_to_mesh(ctx, z, params)
+    v, f, _, _ = latents_to_mesh(ctx, z, params)
     pts, _ = sample_surface(v.numpy(), f.numpy(), n=n, seed=0)
     return pts
