@@ -37,13 +37,14 @@ def metrics(tmp_path_factory) -> dict[str, dict]:
 
 def test_reconstructions_are_close_to_the_ground_truth(metrics):
     # rpg-tiny (CPU-trained) at these settings, default `interp` with the checkpoint's `rpg.mask_refine: hull`
-    # (cameras from the silhouettes, the network's depth placed inside the visual hull): F@0.1 car 0.91,
-    # chair 0.68, lamp 0.66, vase 0.94 (mean 0.80, CD 0.064; before the orbit search ranked its survivors by
-    # coherence, solver version 3: car 0.91, chair 0.87, lamp 0.46, vase 0.79, mean 0.76, CD 0.076). With
+    # (cameras from the silhouettes, the network's depth placed inside the visual hull) and the solid clipped
+    # to that hull (`--hull-clip`): F@0.1 car 0.90, chair 0.71, lamp 0.83, vase 0.99 (mean 0.85, CD 0.057;
+    # unclipped, `--no-hull-clip`: car 0.91, chair 0.68, lamp 0.66, vase 0.94, mean 0.80, CD 0.064; before the
+    # orbit search ranked its survivors by coherence, solver version 3: mean 0.76, CD 0.076). With
     # `--mask-refine none` (its point map): car 0.87, chair 0.51, lamp 0.67, vase 0.98 (mean 0.76, CD 0.083).
     # A blob or a mis-wired stage (e.g. guidance 5, cameras in the wrong frame) scores F ≈ 0.3-0.5.
     f = {k: m["fscore"] for k, m in metrics.items()}
     cd = {k: m["chamfer_l1"] for k, m in metrics.items()}
-    assert sum(f.values()) / len(f) >= 0.70, f
-    assert min(f.values()) >= 0.55, f
-    assert sum(cd.values()) / len(cd) < 0.085, cd
+    assert sum(f.values()) / len(f) >= 0.80, f
+    assert min(f.values()) >= 0.62, f
+    assert sum(cd.values()) / len(cd) < 0.068, cd

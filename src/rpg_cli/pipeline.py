@@ -7,7 +7,8 @@
     5. invert       Z_inv = RF-Solver inversion of Z_data (t: 1 → 0), same conditioning, guidance 1
     6. modulate     α = f(c); Z_noise = [√α·Z_inv + √(1−α)·R[:Q], R[Q:]]  (Noise-Pad + interpolation)
     7. denoise      the multi-view DiT from Z_noise (t: 0 → 1) with classifier-free guidance
-    8. extract      SDF decoded on a grid (hierarchically), marching cubes at 0
+    8. extract      SDF decoded on a grid (hierarchically; clipped to the masks' visual hull where the
+                    cameras come from the masks), marching cubes at 0
 
 then the output steps, cached the same way (`OUTPUT_STEPS`):
     color           vertex colours from the input views (or the cloud's nearest points) for the mesh

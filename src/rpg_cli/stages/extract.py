@@ -27,10 +27,10 @@ HULL_MARGIN_PX = 1.0
 """The silhouettes are widened by this many pixels before they clip: the tolerance of the visual hull that
 `--mask-refine hull` places its points in (`hull_depth_interval`: within a pixel of every other mask), so the
 clip never cuts into the reconstruction it generated from."""
-HULL_KEEP_MIN = 0.5
+HULL_KEEP_MIN = 0.25
 """Clipping is skipped when it would keep less than this fraction of the solid (counted on a coarse grid,
 `HULL_CHECK_RESOLUTION`): then the cameras and the generated shape disagree, and the hull would cut the
-object apart."""
+object apart (a solid from random noise may spill over the silhouettes by half: the shipped lamp keeps 44 %)."""
 HULL_CHECK_RESOLUTION = 32
 """The grid on which `HULL_KEEP_MIN` is checked (33³ decoder queries)."""
 CAMERAS_FROM_MASKS = ("hull", "cameras", "carve")
@@ -97,8 +97,8 @@ def hull_clipped(sdf_fn, hull, slope: float = HULL_SLOPE):
 
 
 def hull_kept_fraction(sdf_fn, hull, resolution: int, bounds: float, batch_size: int) -> float:
-    """The fraction of the solid's grid points (sdf > 0, on a `resolution` grid over ±`bounds`) inside the hull (1.0 when
-    the field has no inside there)."""
+    """The fraction of the solid's grid points (sdf > 0, on a `resolution` grid over ±`bounds`) inside the hull
+    (1.0 when the field has no inside there)."""
     from rpg_cli.mesh.volume import decode_dense, grid_points
 
     grid = decode_dense(sdf_fn, resolution, bounds=bounds, batch_size=batch_size).grid.reshape(-1)
@@ -111,8 +111,9 @@ def hull_kept_fraction(sdf_fn, hull, resolution: int, bounds: float, batch_size:
 
 def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[str, Any], hull=None):
     """DiT-space latents `[T, C]` → (vertices [V, 3], faces [F, 3], decoder queries, clip report). `hull`:
-    (masks, w2c, K) of the views whose visual hull clips the field (`hull_clipped`; skipped when it would keep
-    less than `HULL_KEEP_MIN` of the solid), or None; the report gives the kept fraction and whether it clipped."""
+    (masks, w2c, K) of the views whose visual hull clips the field (`hull_clipped`, with the settings of
+    `params["hull_clip"]`; skipped when it would keep less than `keep_min` of the solid), or None; the report
+    gives the kept fraction and whether it clipped."""
     from rpg_cli.mesh.budget import decode_batch_size
     from rpg_cli.mesh.marching import decimate, extract_mesh, remove_floaters
     from rpg_cli.mesh.volume import decode_dense, decode_hierarchical
@@ -129,12 +130,16 @@ def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[s
     batch = decode_batch_size(ctx.device, cfg.width // cfg.geo_decoder_downsample_ratio,
                               cfg.heads // cfg.geo_decoder_downsample_ratio, tokens.shape[1], tokens.element_size())
     clip: dict[str, Any] = {}
-    if hull is not None:
-        field = hull_field(*hull)
-        kept = hull_kept_fraction(fn, field, min(R, HULL_CHECK_RESOLUTION), params["bounds"], batch)
-        clip = {"hull_kept": round(kept, 4), "hull_clipped": kept >= HULL_KEEP_MIN}
+    check_queries = 0
+    if hull is not None:  # the settings are the stage's parameters (`params["hull_clip"]`, see `params`)
+        hc = params["hull_clip"]
+        field = hull_field(*hull, margin_px=float(hc["margin_px"]))
+        check = min(R, int(hc["check_resolution"]))
+        kept = hull_kept_fraction(fn, field, check, params["bounds"], batch)
+        check_queries = (check + 1) ** 3
+        clip = {"hull_kept": round(kept, 4), "hull_clipped": kept >= float(hc["keep_min"])}
         if clip["hull_clipped"]:
-            fn = hull_clipped(fn, field)
+            fn = hull_clipped(fn, field, slope=float(hc["slope"]))
     if params["hierarchical"]:
         vol = decode_hierarchical(fn, R, bounds=params["bounds"], level=params["level"], band=params.get("band", 0.95),
                                   batch_size=batch)
@@ -145,7 +150,7 @@ def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[s
         v, f = remove_floaters(v, f, keep=FLOATER_FRACTION)
     if params["max_faces"]:
         v, f = decimate(v, f, int(params["max_faces"]))
-    return v, f, vol.num_queries, clip
+    return v, f, vol.num_queries + check_queries, clip
 
 
 def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, Any]) -> StageOutput:
