@@ -96,9 +96,9 @@ def test_points_behind_a_camera_or_outside_its_image_are_outside():
 def test_hull_sdf_shape_checks():
     masks, w2c, K = _sphere_views()
     sd = signed_mask_distance(masks)
-    with pytest.raises(Exception):
+    with pytest.raises(InputError, match="points"):
         visual_hull_sdf(torch.zeros(4, 2), sd, w2c, K)
-    with pytest.raises(Exception):
+    with pytest.raises(InputError, match="w2c"):
         visual_hull_sdf(torch.zeros(4, 3), sd, w2c[:2], K)
     assert visual_hull_sdf(torch.zeros(0, 3), sd, w2c, K).shape == (0,)
     assert np.isfinite(visual_hull_sdf(torch.zeros(5, 3), sd, w2c, K).numpy()).all()

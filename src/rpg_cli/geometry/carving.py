@@ -26,6 +26,7 @@ import torch.nn.functional as F
 
 from rpg_cli.checks import check_shape
 from rpg_cli.errors import InputError
+from rpg_cli.geometry.silhouette import outside_distance
 
 
 def signed_mask_distance(masks: torch.Tensor) -> torch.Tensor:
@@ -37,14 +38,14 @@ def signed_mask_distance(masks: torch.Tensor) -> torch.Tensor:
     check_shape(masks, "[V, H, W]", "masks")
     if masks.dtype != torch.bool:
         raise InputError(f"masks must be a bool tensor, got {masks.dtype}")
+    outside_all = outside_distance(masks).numpy()
     out = []
-    for m in masks.cpu().numpy():
+    for m, outside in zip(masks.cpu().numpy(), outside_all):
         H, W = m.shape
         if not m.any():
             out.append(np.full(m.shape, -float(H + W), np.float32))
             continue
-        inside = distance_transform_edt(np.pad(m, 1)) [1:-1, 1:-1]  # the image's border counts as background
-        outside = distance_transform_edt(~m)
+        inside = distance_transform_edt(np.pad(m, 1))[1:-1, 1:-1]  # the image's border counts as background
         out.append(np.where(m, inside - 0.5, -(outside - 0.5)).astype(np.float32))
     return torch.from_numpy(np.stack(out))
 
