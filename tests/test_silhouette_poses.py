@@ -21,6 +21,7 @@ from rpg_cli.geometry.silhouette_poses import (
     hull_points,
     make_problem,
     orbit_from_w2c,
+    orbit_pose_candidates,
     orbit_w2c,
     sample_elevations,
     solve_orbit_poses,
@@ -171,6 +172,19 @@ def test_solver_recovers_the_cameras_from_the_masks_alone(scene):
     assert float(sol.az[0]) == pytest.approx(float(AZ[0]))  # the gauge
     again = solve_orbit_poses(masks, K, dist, starts=start, az0=float(AZ[0]))
     assert torch.equal(again.w2c, sol.w2c)  # deterministic
+
+
+def test_candidates_come_least_cost_first_and_the_solution_is_the_first(scene):
+    w2c, K, masks, _ = scene
+    dist = torch.full((4,), DIST, dtype=torch.float64)
+    start = torch.stack([torch.zeros(4), torch.full((4,), 0.3)], -1)[None].double()
+    cands = orbit_pose_candidates(masks, K, dist, starts=start, az0=float(AZ[0]), hypotheses=2048, keep=6)
+    assert len(cands) == 6 + 1  # the survivors and the first start
+    costs = [c.cost for c in cands]
+    assert costs == sorted(costs) and costs[-1] > costs[0]
+    assert all(float(c.az[0]) == pytest.approx(float(AZ[0])) for c in cands)  # every one keeps the gauge
+    sol = solve_orbit_poses(masks, K, dist, starts=start, az0=float(AZ[0]), hypotheses=2048, keep=6)
+    assert torch.equal(sol.w2c, cands[0].w2c) and sol.cost == cands[0].cost
 
 
 def test_hull_contains_the_surface_and_its_points_are_near_it(scene):

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from rpg_cli.geometry.silhouette_poses import (camera_coherence_cost, framing_cameras, make_problem, orbit_from_w2c,
-                                               solve_orbit_poses)
+                                               orbit_pose_candidates, solve_orbit_poses)
 from rpg_cli.geometry.cameras import camera_centers
 from rpg_cli.pipeline import RunParams, run_pipeline
 from rpg_cli.stages.reconstruct import _gt_cameras  # the dataset's cameras exactly as --gt-cameras maps them
@@ -89,7 +89,7 @@ def main() -> None:
         import ast
         import inspect
 
-        known = set(inspect.signature(solve_orbit_poses).parameters) - {"masks", "K", "dist", "starts"}
+        known = set(inspect.signature(orbit_pose_candidates).parameters) - {"masks", "K", "dist", "starts"}
         solver = {}
         for item in a.solver:
             key, sep, value = item.partition("=")

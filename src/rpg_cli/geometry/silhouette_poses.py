@@ -327,11 +327,19 @@ def _adam(params: list[torch.Tensor], objective, steps: int, lr: float, betas=(0
 
 
 def solve_orbit_poses(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, starts: torch.Tensor | None = None,
-                      az0: float = 0.0, hypotheses: int = 32768, tangent_keep: int = 128, tangent_steps: int = 60,
-                      keep: int = 16, steps: int = 30, prior: float = 0.05, scale_prior: float = 1.0,
-                      fov: bool = True, seed: int = 0, lr_deg: float = 2.0, rank_pixels: int | None = 32
-                      ) -> OrbitSolution:
-    """Search the orbit poses of V views from their masks (module doc).
+                      **search) -> OrbitSolution:
+    """The least-cost orbit poses of V views from their masks: the first of `orbit_pose_candidates` (same
+    arguments)."""
+    return orbit_pose_candidates(masks, K, dist, starts, **search)[0]
+
+
+def orbit_pose_candidates(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor,
+                          starts: torch.Tensor | None = None, az0: float = 0.0, hypotheses: int = 32768,
+                          tangent_keep: int = 128, tangent_steps: int = 60, keep: int = 16, steps: int = 30,
+                          prior: float = 0.05, scale_prior: float = 1.0, fov: bool = True, seed: int = 0,
+                          lr_deg: float = 2.0, rank_pixels: int | None = 32) -> list[OrbitSolution]:
+    """Search the orbit poses of V views from their masks (module doc) -> every refined survivor, least cost
+    first (ties in their search order).
 
     Stages: `hypotheses` random (az, el) sets are ranked by `tangency_cost` (+ the prior); the best
     `tangent_keep` (and every given start) are refined by `tangent_steps` Adam steps on it; the best `keep` of
@@ -410,18 +418,20 @@ def solve_orbit_poses(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, 
     n_starts = min(n_starts, 1)  # the first start (kept at index 0) goes on
     pick = best_of(score, keep)
     az, el, gs, ls = adam([az[pick], el[pick], gs[pick], ls[pick]], coherent, steps)
+    out = []
     with torch.no_grad():
         final = coherent(az, el, gs, ls)
-        best = int(torch.argmin(final))
-        a_b = torch.remainder(az[best] * free + az0 + math.pi, 2 * math.pi) - math.pi
-        e_b, l_b = el[best], ls[best] * free
-        fmul, d_b = reframe(prob.dist.double(), (gs[best] if fov else torch.zeros_like(gs[best])).double()[None])
-        w2c = orbit_w2c(a_b.double(), e_b.double(), d_b[0])
-        K2 = prob.K.double().clone()
-        m = fmul[0] * torch.exp(l_b.double())
-        K2[:, 0, 0] *= m
-        K2[:, 1, 1] *= m
-    return OrbitSolution(a_b.double(), e_b.double(), l_b.double(), w2c, K2, float(final[best]), start_cost)
+        for i in torch.argsort(final, stable=True).tolist():
+            a_i = torch.remainder(az[i] * free + az0 + math.pi, 2 * math.pi) - math.pi
+            e_i, l_i = el[i], ls[i] * free
+            fmul, d_i = reframe(prob.dist.double(), (gs[i] if fov else torch.zeros_like(gs[i])).double()[None])
+            w2c = orbit_w2c(a_i.double(), e_i.double(), d_i[0])
+            K2 = prob.K.double().clone()
+            m = fmul[0] * torch.exp(l_i.double())
+            K2[:, 0, 0] *= m
+            K2[:, 1, 1] *= m
+            out.append(OrbitSolution(a_i.double(), e_i.double(), l_i.double(), w2c, K2, float(final[i]), start_cost))
+    return out
 
 
 def hull_depth_interval(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, samples: int = 64,
