@@ -121,3 +121,29 @@ def test_extract_clips_a_field_to_a_hull_and_measures_what_it_keeps():
     assert hull_kept_fraction(ball, left, 32, 1.01, 8000) == pytest.approx(0.5, abs=0.05)
     assert hull_kept_fraction(ball, lambda X: torch.ones(X.shape[:-1]), 32, 1.01, 8000) == 1.0
     assert hull_kept_fraction(lambda X: -torch.ones(X.shape[:-1]), left, 32, 1.01, 8000) == 1.0  # no inside
+
+
+def test_a_solid_turned_a_quarter_against_the_hull_is_turned_back_before_the_clip():
+    """The canonical frame holds up to quarter turns about +Y: a bar along Z clipped to a hull along X would be
+    cut to their intersection; the turn that fits it (90° or 270°, a bar is symmetric) keeps it whole."""
+    from rpg_cli.stages.extract import best_quarter_turn, hull_kept_fractions, quarter_turn, turned
+
+    def box(half):
+        h = torch.tensor(half, dtype=torch.float64)
+        return lambda X: (h.to(X.dtype) - X.abs()).amin(dim=-1)
+
+    bar_z = box([0.2, 0.2, 0.8])
+    hull_x = box([0.9, 0.3, 0.3])
+    kept = hull_kept_fractions(bar_z, hull_x, 32, 1.01, 8000)
+    assert kept[0] < 0.5 and kept[1] == pytest.approx(1.0) and kept[3] == pytest.approx(1.0)
+    k = best_quarter_turn(kept, 0.1)
+    assert k == 1  # the first of the equal best
+    X = torch.tensor([[0.7, 0.0, 0.0], [0.0, 0.0, 0.7]], dtype=torch.float64)
+    assert (turned(bar_z, k)(X) > 0).tolist() == [True, False]  # now along X
+    # x' = cos·x + sin·z: a quarter turn takes +Z to +X, as `axis_aligning_yaw`'s convention
+    assert torch.allclose(quarter_turn(1) @ torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64),
+                          torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+    # a solid that fits as generated is never turned, nor for a gain under the threshold
+    assert best_quarter_turn(hull_kept_fractions(hull_x, hull_x, 32, 1.01, 8000), 0.1) == 0
+    assert best_quarter_turn([0.50, 0.55, 0.5, 0.5], 0.1) == 0
+    assert best_quarter_turn([0.50, 0.55, 0.7, 0.5], 0.1) == 2

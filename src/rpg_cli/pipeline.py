@@ -7,8 +7,9 @@
     5. invert       Z_inv = RF-Solver inversion of Z_data (t: 1 → 0), same conditioning, guidance 1
     6. modulate     α = f(c); Z_noise = [√α·Z_inv + √(1−α)·R[:Q], R[Q:]]  (Noise-Pad + interpolation)
     7. denoise      the multi-view DiT from Z_noise (t: 0 → 1) with classifier-free guidance
-    8. extract      SDF decoded on a grid (hierarchically; clipped to the masks' visual hull where the
-                    cameras come from the masks), marching cubes at 0
+    8. extract      SDF decoded on a grid (hierarchically; where the cameras come from the masks, turned by
+                    the quarter turn about +Y that fits the masks' visual hull, then clipped to it),
+                    marching cubes at 0
 
 then the output steps, cached the same way (`OUTPUT_STEPS`):
     color           vertex colours from the input views (or the cloud's nearest points) for the mesh
@@ -140,7 +141,8 @@ class RunParams:
     (cameras from the silhouettes, points from the visual hull; one view: its mask inflated into a solid)."""
     hull_clip: bool = True
     """Intersect the generated solid with the visual hull of the input masks where the run's cameras agree
-    with them (solved or refined from the masks, or the dataset's); never with a network's own cameras."""
+    with them (solved or refined from the masks, or the dataset's), after turning it by the quarter turn about
+    +Y that fits the hull best; never with a network's own cameras."""
     keep_floaters: bool = False
     """Keep small disconnected mesh fragments."""
     max_faces: int | None = None

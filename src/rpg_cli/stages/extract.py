@@ -5,7 +5,9 @@ Where the run's cameras agree with its masks (`clips_to_hull`), the decoded fiel
 masks' visual hull, min(SDF, `HULL_SLOPE` · hull(X)) (`geometry.carving`): the surface a view saw lies in its
 silhouette's cone, so whatever the shape model's prior puts outside a cone (a wider seat, a limb the views do
 not show) is cut away, and a solid inside every cone is unchanged. The clipped field is what the
-hierarchical decoding refines, so the cut is as fine as the grid."""
+hierarchical decoding refines, so the cut is as fine as the grid. The canonical frame is fixed only up to
+quarter turns about +Y, so the solid is first turned by the quarter turn that fits it to the hull
+(`best_quarter_turn`), which also puts it in the frame of the cameras the colour stage projects with."""
 
 from __future__ import annotations
 
@@ -33,6 +35,11 @@ HULL_KEEP_MIN = 0.25
 object apart (a solid from random noise may spill over the silhouettes by half: the shipped lamp keeps 44 %)."""
 HULL_CHECK_RESOLUTION = 32
 """The grid on which `HULL_KEEP_MIN` is checked (33³ decoder queries)."""
+HULL_TURN_MIN_GAIN = 0.1
+"""The solid is turned by a quarter turn about +Y before it is clipped when that keeps at least this much more
+of it inside the hull (`best_quarter_turn`): the canonical frame is fixed up to quarter turns about +Y
+(method.md §4), and the shape model may put a long object's length along Z where the views' cameras, squared to
+the hull's axes, have it along X; clipped unturned, the two would cut each other to their intersection."""
 CAMERAS_FROM_MASKS = ("hull", "cameras", "carve")
 """`--mask-refine` modes whose cameras are solved or refined to agree with the masks."""
 
@@ -59,7 +66,8 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
         "band": shape_config(ctx).decode_band,
         "hierarchical": p.hierarchical,
         "hull_clip": ({"margin_px": HULL_MARGIN_PX, "slope": HULL_SLOPE, "keep_min": HULL_KEEP_MIN,
-                       "check_resolution": HULL_CHECK_RESOLUTION} if clips_to_hull(p) else False),
+                       "check_resolution": HULL_CHECK_RESOLUTION, "turn_min_gain": HULL_TURN_MIN_GAIN}
+                      if clips_to_hull(p) else False),
         "bounds": 1.01,
         "level": 0.0,
         "keep_floaters": p.keep_floaters,
@@ -96,24 +104,57 @@ def hull_clipped(sdf_fn, hull, slope: float = HULL_SLOPE):
     return clipped
 
 
-def hull_kept_fraction(sdf_fn, hull, resolution: int, bounds: float, batch_size: int) -> float:
-    """The fraction of the solid's grid points (sdf > 0, on a `resolution` grid over ±`bounds`) inside the hull
-    (1.0 when the field has no inside there)."""
+def quarter_turn(k: int) -> torch.Tensor:
+    """`[3, 3]` float64: the turn by k·90° about +Y (x' = cos·x + sin·z, as `axis_aligning_yaw`)."""
+    c, s = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)][k % 4]
+    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float64)
+
+
+def hull_kept_fractions(sdf_fn, hull, resolution: int, bounds: float, batch_size: int) -> list[float]:
+    """For k = 0..3, the fraction of the solid's grid points (sdf > 0, on a `resolution` grid over ±`bounds`)
+    that lie inside the hull once the solid is turned by k·90° about +Y (`quarter_turn`): 1.0 each when the
+    field has no inside there. The cube maps onto itself under these turns, so no point leaves the grid."""
     from rpg_cli.mesh.volume import decode_dense, grid_points
 
     grid = decode_dense(sdf_fn, resolution, bounds=bounds, batch_size=batch_size).grid.reshape(-1)
     inside = grid > 0
     if not bool(inside.any()):
-        return 1.0
+        return [1.0] * 4
     pts = grid_points(resolution, bounds).reshape(-1, 3)[inside]
-    return float((hull(pts) > 0).double().mean())
+    return [float((hull(pts @ quarter_turn(k).to(pts.dtype).T) > 0).double().mean()) for k in range(4)]
+
+
+def hull_kept_fraction(sdf_fn, hull, resolution: int, bounds: float, batch_size: int) -> float:
+    """The fraction of the solid's grid points (sdf > 0, on a `resolution` grid over ±`bounds`) inside the hull
+    (1.0 when the field has no inside there)."""
+    return hull_kept_fractions(sdf_fn, hull, resolution, bounds, batch_size)[0]
+
+
+def best_quarter_turn(kept: list[float], min_gain: float) -> int:
+    """The quarter turn k (0..3) that keeps the most of the solid inside the hull (`hull_kept_fractions`), when
+    it keeps at least `min_gain` more than the solid as generated; else 0 (the first of equals)."""
+    k = max(range(4), key=lambda i: (kept[i], -i))
+    return k if kept[k] >= kept[0] + min_gain else 0
+
+
+def turned(sdf_fn, k: int):
+    """`sdf_fn` of the solid turned by k·90° about +Y: X ↦ sdf(R_kᵀ X)."""
+    if k % 4 == 0:
+        return sdf_fn
+    R = quarter_turn(k)
+
+    def fn(X: torch.Tensor) -> torch.Tensor:
+        return sdf_fn(X @ R.to(X.dtype))  # row vectors: X R = (Rᵀ Xᵀ)ᵀ
+
+    return fn
 
 
 def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[str, Any], hull=None):
     """DiT-space latents `[T, C]` → (vertices [V, 3], faces [F, 3], decoder queries, clip report). `hull`:
     (masks, w2c, K) of the views whose visual hull clips the field (`hull_clipped`, with the settings of
-    `params["hull_clip"]`; skipped when it would keep less than `keep_min` of the solid), or None; the report
-    gives the kept fraction and whether it clipped."""
+    `params["hull_clip"]`: first turned by the quarter turn about +Y that fits it to the hull,
+    `best_quarter_turn`; skipped when it would keep less than `keep_min` of the solid), or None; the report
+    gives the kept fractions (per quarter turn, and of the turn taken), the turn and whether it clipped."""
     from rpg_cli.mesh.budget import decode_batch_size
     from rpg_cli.mesh.marching import decimate, extract_mesh, remove_floaters
     from rpg_cli.mesh.volume import decode_dense, decode_hierarchical
@@ -135,11 +176,15 @@ def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[s
         hc = params["hull_clip"]
         field = hull_field(*hull, margin_px=float(hc["margin_px"]))
         check = min(R, int(hc["check_resolution"]))
-        kept = hull_kept_fraction(fn, field, check, params["bounds"], batch)
+        kept = hull_kept_fractions(fn, field, check, params["bounds"], batch)
         check_queries = (check + 1) ** 3
-        clip = {"hull_kept": round(kept, 4), "hull_clipped": kept >= float(hc["keep_min"])}
+        k = best_quarter_turn(kept, float(hc.get("turn_min_gain", float("inf"))))
+        clip = {"hull_kept": round(kept[k], 4), "hull_kept_turns": [round(x, 4) for x in kept],
+                "hull_turn_deg": 90 * k, "hull_clipped": kept[k] >= float(hc["keep_min"])}
         if clip["hull_clipped"]:
-            fn = hull_clipped(fn, field, slope=float(hc["slope"]))
+            fn = hull_clipped(turned(fn, k), field, slope=float(hc["slope"]))
+        else:
+            clip["hull_turn_deg"] = 0
     if params["hierarchical"]:
         vol = decode_hierarchical(fn, R, bounds=params["bounds"], level=params["level"], band=params.get("band", 0.95),
                                   batch_size=batch)
