@@ -310,3 +310,8 @@ def test_orbit_cost_tells_a_search_failure_from_a_found_camera_set():
     assert old["verdict"] == "search", old
     assert old["cost_gt_px"] < old["cost_solution_px"]
     assert found["cost_solution_px"] <= old["cost_solution_px"]
+    # its refined candidates: the first is the solution, so the nearest is at least as near; here one of the
+    # 8 is within 20° (16°: a better ranking among them would have fixed this search), "reachable"
+    assert old["nearest_candidate_deg"] <= 20.0 < old["rel_rot_err_median_deg"]
+    assert old["reachable"] is True
+    assert "nearest_candidate_deg" not in found  # the stage's own cameras: no candidates to report

@@ -15,9 +15,12 @@ solution's median relative rotation error over view pairs (gauge-free) and the v
     search     wrong, and the true cameras cost less than the solution (a search failure)
     ambiguous  wrong, and the true cameras cost as much or more (the masks do not decide)
 
-`--solver KEY=VALUE` (repeatable; keyword arguments of `solve_orbit_poses`, e.g. `keep=8 rank_pixels=None`, the
-version-3 search) solves the same problem here instead, from the same start as the stage (the network's cameras
-of a `--mask-refine none` run): a search variant is scored without changing the package.
+`--solver KEY=VALUE` (repeatable; keyword arguments of `orbit_pose_candidates`, e.g. `keep=8 rank_pixels=None`,
+the version-3 search; `--solver` alone: the stage's own arguments) solves the same problem here instead, from the
+same start as the stage (the network's cameras of a `--mask-refine none` run): a search variant is scored without
+changing the package. It also reports the relative error of the nearest of the search's refined candidates: a
+wrong object with a candidate within `--ok-deg` is `reachable` (a better ranking among the candidates could fix
+it), the others need a search that finds other minima.
 
 Usage: python tools/bench_orbit_cost.py DATASET [--views 9,18,19,20] [--ok-deg 20] [--solver K=V ...] [--json OUT]
 """
@@ -34,7 +37,7 @@ import numpy as np
 import torch
 
 from rpg_cli.geometry.silhouette_poses import (camera_coherence_cost, framing_cameras, make_problem, orbit_from_w2c,
-                                               orbit_pose_candidates, solve_orbit_poses)
+                                               orbit_pose_candidates)
 from rpg_cli.geometry.cameras import camera_centers
 from rpg_cli.pipeline import RunParams, run_pipeline
 from rpg_cli.stages.reconstruct import _gt_cameras  # the dataset's cameras exactly as --gt-cameras maps them
@@ -59,10 +62,12 @@ def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None
         w2c_gt, K_gt = _gt_cameras(params, seg)  # canonical w2c, intrinsics in the masks' pixels
         w2c_sol = torch.from_numpy(np.asarray(rec["w2c"], np.float64))
         K_sol = torch.from_numpy(np.asarray(rec["intrinsics"], np.float64))
+    nearest = None
     if solver is not None:  # the stage's solve, from the network's cameras, with the given arguments
         az, el, _ = orbit_from_w2c(w2c_sol)
-        sol = solve_orbit_poses(masks, K0, dist, starts=torch.stack([az, el], -1)[None], **solver)
-        w2c_sol, K_sol = sol.w2c, sol.K
+        cands = orbit_pose_candidates(masks, K0, dist, starts=torch.stack([az, el], -1)[None], **solver)
+        w2c_sol, K_sol = cands[0].w2c, cands[0].K
+        nearest = min(float(np.median(relative_rotation_errors_deg(c.w2c.numpy(), w2c_gt.numpy()))) for c in cands)
     with torch.no_grad():
         cost = camera_coherence_cost(prob, torch.stack([w2c_sol, w2c_gt]), torch.stack([K_sol, K_gt]),
                                      torch.stack([camera_centers(w2c_sol).norm(dim=-1),
@@ -70,7 +75,11 @@ def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None
     rel = float(np.median(relative_rotation_errors_deg(w2c_sol.numpy(), w2c_gt.numpy())))
     c_sol, c_gt = float(cost[0]), float(cost[1])
     verdict = "ok" if rel <= ok_deg else "search" if c_gt < c_sol else "ambiguous"
-    return {"cost_solution_px": c_sol, "cost_gt_px": c_gt, "rel_rot_err_median_deg": rel, "verdict": verdict}
+    row = {"cost_solution_px": c_sol, "cost_gt_px": c_gt, "rel_rot_err_median_deg": rel, "verdict": verdict}
+    if nearest is not None:
+        row["nearest_candidate_deg"] = nearest
+        row["reachable"] = verdict != "ok" and nearest <= ok_deg
+    return row
 
 
 def main() -> None:
@@ -79,8 +88,8 @@ def main() -> None:
     ap.add_argument("--views", default="9,18,19,20")
     ap.add_argument("--ok-deg", type=float, default=20.0)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--solver", nargs="+", default=None, metavar="KEY=VALUE",
-                    help="solve_orbit_poses keyword arguments (Python literals), e.g. keep=8 rank_pixels=None")
+    ap.add_argument("--solver", nargs="*", default=None, metavar="KEY=VALUE",
+                    help="orbit_pose_candidates keyword arguments (Python literals), e.g. keep=8 rank_pixels=None")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -107,9 +116,12 @@ def main() -> None:
     for rc in objects:
         name = rc.parent.name
         rows[name] = r = score_object(rc, a.views, a.ok_deg, solver)
+        near = f"  nearest candidate {r['nearest_candidate_deg']:6.1f} deg" if "nearest_candidate_deg" in r else ""
         print(f"{name:28s} cost solution {r['cost_solution_px']:6.3f} px  true {r['cost_gt_px']:6.3f} px  "
-              f"rel rot {r['rel_rot_err_median_deg']:6.1f} deg  {r['verdict']}", flush=True)
+              f"rel rot {r['rel_rot_err_median_deg']:6.1f} deg  {r['verdict']}{near}", flush=True)
     counts = {v: sum(r["verdict"] == v for r in rows.values()) for v in ("ok", "search", "ambiguous")}
+    if solver is not None:
+        counts["reachable"] = sum(bool(r["reachable"]) for r in rows.values())
     print(f"{len(rows)} objects: " + ", ".join(f"{k} {n}" for k, n in counts.items())
           + f"; median cost solution {np.median([r['cost_solution_px'] for r in rows.values()]):.3f} px, "
           f"true {np.median([r['cost_gt_px'] for r in rows.values()]):.3f} px")
