@@ -11,6 +11,7 @@ quarter turns about +Y, so the solid is first turned by the quarter turn that fi
 
 from __future__ import annotations
 
+import math
 from typing import Any, Mapping
 
 import numpy as np
@@ -105,9 +106,11 @@ def hull_clipped(sdf_fn, hull, slope: float = HULL_SLOPE):
 
 
 def quarter_turn(k: int) -> torch.Tensor:
-    """`[3, 3]` float64: the turn by k·90° about +Y (x' = cos·x + sin·z, as `axis_aligning_yaw`)."""
-    c, s = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)][k % 4]
-    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float64)
+    """`[3, 3]` float64: the turn by k·90° about +Y (`turn_about_y`'s convention, x' = cos·x + sin·z), its
+    entries exactly 0 or ±1."""
+    from rpg_cli.geometry.silhouette_poses import turn_about_y
+
+    return turn_about_y(k * math.pi / 2).round()
 
 
 def hull_kept_fractions(sdf_fn, hull, resolution: int, bounds: float, batch_size: int) -> list[float]:
@@ -178,13 +181,13 @@ def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[s
         check = min(R, int(hc["check_resolution"]))
         kept = hull_kept_fractions(fn, field, check, params["bounds"], batch)
         check_queries = (check + 1) ** 3
-        k = best_quarter_turn(kept, float(hc.get("turn_min_gain", float("inf"))))
+        k = best_quarter_turn(kept, float(hc["turn_min_gain"]))
+        clipped = kept[k] >= float(hc["keep_min"])
+        k = k if clipped else 0  # no clip, no turn: the solid stays as generated
         clip = {"hull_kept": round(kept[k], 4), "hull_kept_turns": [round(x, 4) for x in kept],
-                "hull_turn_deg": 90 * k, "hull_clipped": kept[k] >= float(hc["keep_min"])}
-        if clip["hull_clipped"]:
+                "hull_turn_deg": 90 * k, "hull_clipped": clipped}
+        if clipped:
             fn = hull_clipped(turned(fn, k), field, slope=float(hc["slope"]))
-        else:
-            clip["hull_turn_deg"] = 0
     if params["hierarchical"]:
         vol = decode_hierarchical(fn, R, bounds=params["bounds"], level=params["level"], band=params.get("band", 0.95),
                                   batch_size=batch)
