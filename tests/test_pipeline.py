@@ -235,6 +235,14 @@ def test_mask_refinement_is_a_reconstruct_parameter(base, tmp_path):
         replace(base, mask_refine="sculpt").validate()
 
 
+def _about_the_orbit_centre(w2c: torch.Tensor, fit: dict) -> torch.Tensor:
+    """The fitted cameras `w2c [V, 4, 4]` back in a frame centred on their orbit's centre, which the fit into the
+    cube moved to `fit["shift"]` (and scaled): world X ↦ X − shift, so `orbit_from_w2c` reads them again."""
+    out = w2c.clone()
+    out[:, :3, 3] = w2c[:, :3, 3] + w2c[:, :3, :3] @ torch.tensor(fit["shift"], dtype=w2c.dtype)
+    return out
+
+
 def test_hull_mode_solves_the_cameras_from_the_masks_and_takes_the_hulls_points(base, tmp_path):
     """`--mask-refine hull`: cameras from silhouette coherence (upright orbit cameras looking at the origin,
     view 0's azimuth in [-45°, 45°]), every point on the visual hull (inside every other view's mask),
@@ -248,6 +256,7 @@ def test_hull_mode_solves_the_cameras_from_the_masks_and_takes_the_hulls_points(
     meta = art.header["meta"]["mask_refine"]
     assert meta["coherence_px"] <= meta["coherence_start_px"]  # the network's cameras were one start
     assert -45.0 < meta["yaw_deg"] <= 45.0
+    assert "cube_fit" not in meta  # several views keep the framing's scale and centre
     w2c = torch.from_numpy(np.asarray(art["w2c"]))
     az, el, dist = orbit_from_w2c(w2c)
     assert abs(math.degrees(float(az[0]))) <= 45.0 + 1e-6
@@ -279,11 +288,14 @@ def test_hull_mode_with_one_view_inflates_its_silhouette(base, tmp_path):
     res = run_pipeline(one, tmp_path / "w", until="reconstruct")
     art = res.artifacts["reconstruct"]
     assert art.header["meta"]["mask_refine"]["inflated"] is True
-    w2c = torch.from_numpy(np.asarray(art["w2c"]))
-    az, el, _ = orbit_from_w2c(w2c)
-    assert math.degrees(float(el[0])) == pytest.approx(SINGLE_VIEW_ELEVATION_DEG, abs=1e-6)
+    az, el, _ = orbit_from_w2c(_about_the_orbit_centre(torch.from_numpy(np.asarray(art["w2c"])),
+                                                       art.header["meta"]["mask_refine"]["cube_fit"]))
+    assert math.degrees(float(el[0])) == pytest.approx(SINGLE_VIEW_ELEVATION_DEG, abs=0.05)
     assert abs(math.degrees(float(az[0]))) <= 45.0 + 1e-6
+    w2c = torch.from_numpy(np.asarray(art["w2c"]))
     pts = torch.from_numpy(np.asarray(art["points"])).double()
+    lo, hi = pts.min(0).values, pts.max(0).values  # a photo frames its object as it likes: fitted into the cube
+    assert float((hi - lo).max()) == pytest.approx(2.0, abs=1e-4) and float((hi + lo).abs().max()) < 1e-4
     nrm = torch.from_numpy(np.asarray(art["normals"])).double()
     conf = np.asarray(art["conf"])
     assert set(np.unique(conf).tolist()) == set(SHEET_CONFIDENCE) and (np.asarray(art["view_index"]) == 0).all()

@@ -26,7 +26,9 @@ axes, and takes each view's points on its rays inside the visual hull of the oth
 depth (mapped per view onto the hull) puts them, with confidence from the hull's thickness there (with
 `--gt-cameras`: the dataset's cameras, same points).
 With one view there is no hull: its camera is framed the same way at `SINGLE_VIEW_ELEVATION_DEG`, and the
-points are the two sheets of its mask's inflated solid (`rpg_cli.geometry.inflation`).
+points are the two sheets of its mask's inflated solid (`rpg_cli.geometry.inflation`), turned square to the
+axes and moved into the cube (bounding box centred, longest side 2; the camera follows), since a photo frames
+its object as it likes.
 """
 
 from __future__ import annotations
@@ -69,6 +71,8 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
             own["hull"] = {"fov_deg": ASSUMED_FOV_DEG, "solver": SOLVER_VERSION}
             if len(p.images) == 1:
                 own["hull"]["inflation"] = {"elevation_deg": SINGLE_VIEW_ELEVATION_DEG, "sheets": SHEET_CONFIDENCE}
+                if not p.gt_cameras:
+                    own["hull"]["inflation"]["fit"] = "cube"
     if p.gt_points:
         own["gt_points"] = file_digest(p.gt_points)
         own["gt_points_samples"] = 100_000
@@ -296,6 +300,27 @@ def _square_to_axes(world: torch.Tensor, valid: torch.Tensor, w2c: torch.Tensor
     return world, w2c, round(math.degrees(theta), 2)
 
 
+def _fit_into_cube(world: torch.Tensor, valid: torch.Tensor, w2c: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    """Point maps `[V, H, W, 3]` (valid where `valid`) and their cameras moved into the canonical cube: the
+    points' bounding box centred at the origin with its longest side 2 (`geometry.icp.normalize_to_cube`, as
+    `rpg invert --normalize` does), the cameras following so that every point keeps its pixel.
+
+    For one view only (`_inflated_reconstruction`): its camera is framed for an object whose cube fills the
+    view as the `bench` protocol frames it, but a photo frames its object as it likes (the plush of
+    `../shared/data/photos` reached y = ±1.5, and the shape model's cube cut it to a band). Several views keep
+    the framing: there it is the better estimate of the object's box (measured: fitting the hull's box moved
+    `rpg bench ../shared/data/real` from CD 0.151 to 0.168, the hull being inflated where cameras are wrong)."""
+    from rpg_cli.geometry.cameras import transform_cameras
+    from rpg_cli.geometry.icp import normalize_to_cube
+
+    _, S = normalize_to_cube(world[valid].double().numpy())
+    S = torch.from_numpy(S)
+    world = torch.where(valid[..., None], (world.double() @ S[:3, :3].T + S[:3, 3]).float(), world)
+    w2c = transform_cameras(w2c, S)
+    return world, w2c, {"scale": round(float(S[0, 0]), 4), "shift": [round(float(x), 4) for x in S[:3, 3]]}
+
+
 SINGLE_VIEW_ELEVATION_DEG = 15.0
 """The elevation assumed for a lone view (`--mask-refine hull` with one image): a photograph's usual vantage,
 a little above the object (the `bench` protocol draws three quarters of its views above the horizon)."""
@@ -328,6 +353,7 @@ def _inflated_reconstruction(p, seg: Artifact, masks: torch.Tensor):
     valid = torch.stack([masks[0], masks[0]])
     if not p.gt_cameras:
         world, w2c, meta["yaw_deg"] = _square_to_axes(world, valid, w2c)
+        world, w2c, meta["cube_fit"] = _fit_into_cube(world, valid, w2c)
     conf = torch.stack([torch.full((H, W), c, dtype=torch.float32) for c in SHEET_CONFIDENCE]) * valid
     return w2c, K, world, conf, valid, meta
 
