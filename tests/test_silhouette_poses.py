@@ -139,6 +139,19 @@ def test_true_cameras_are_coherent_and_wrong_ones_are_not(scene):
     assert bool((coh[1:] > 4 * coh[0]).all())
 
 
+def test_cameras_at_one_place_are_excluded_not_a_perfect_score(scene):
+    # with no baseline every tangent plane measures 0: four views stacked at one place would score a perfect 0
+    # and an exhaustive grid of hypotheses picks exactly that; such pairs count `excluded`, as unscorable ones do
+    _, K, masks, _ = scene
+    rays = torch.stack([hull_points(masks[v], K[v]) for v in range(4)])
+    dist = torch.full((4,), DIST)
+    stacked = tangency_cost(rays, dist, torch.zeros(1, 4), torch.full((1, 4), 0.3))
+    assert float(stacked[0]) == pytest.approx(0.1)
+    two = tangency_cost(rays, dist, torch.tensor([[0.0, 0.0, -2.0, 2.5]]), torch.tensor([[0.3, 0.3, 0.8, 0.5]]))
+    true = tangency_cost(rays, dist, AZ[None].float(), EL[None].float())
+    assert float(two[0]) >= 0.1 / 6 and float(true[0]) < 0.03  # one excluded pair of six at least; the truth scores
+
+
 def test_any_cameras_are_scored_like_the_orbit_cameras_they_are(scene):
     # camera_coherence_cost scores given w2c / K: on the orbit cameras it is coherence_cost itself, and it
     # tells true from wrong cameras that no orbit parametrisation holds (the dataset's, as bench tools score)

@@ -241,7 +241,9 @@ def tangency_cost(rays: torch.Tensor, dist: torch.Tensor, az: torch.Tensor, el: 
     |ψmax_j − ψmax_k| over the hull rays `rays [V, Q, 3]` (`hull_points`). Exact for perspective cameras, and
     cheap enough to rank a few hundred thousand hypotheses before `coherence_cost` refines the best. A pair
     whose epipole falls inside a silhouette (angles spanning more than ±80°) cannot be scored and counts
-    `excluded` (about a random pair's residual), so that the search does not seek such pairs out.
+    `excluded` (about a random pair's residual), so that the search does not seek such pairs out; so does a
+    pair of cameras at one place (no baseline: every plane would measure 0, a perfect score for a degenerate
+    set of views, which an exhaustive grid of hypotheses finds at once).
     `fov_shift [B, V]`: each view's half field of view changed at equal framing (`reframe`)."""
     B, V = az.shape
     fmul, d = reframe(dist.to(az.dtype), torch.zeros_like(az) if fov_shift is None else fov_shift)
@@ -254,11 +256,12 @@ def tangency_cost(rays: torch.Tensor, dist: torch.Tensor, az: torch.Tensor, el: 
     lim = math.tan(math.radians(80.0))
     for j in range(V):
         for k in range(j + 1, V):
-            base = F.normalize(cen[:, k] - cen[:, j], dim=-1)
+            gap = cen[:, k] - cen[:, j]
+            base = F.normalize(gap, dim=-1)
             to0 = -cen[:, j]
             u1 = F.normalize(to0 - (to0 * base).sum(-1, keepdim=True) * base, dim=-1)
             u2 = torch.linalg.cross(base, u1)
-            lo, hi, ok = [], [], torch.ones(B, dtype=torch.bool)
+            lo, hi, ok = [], [], gap.norm(dim=-1) > 1e-6 * cen[:, j].norm(dim=-1)
             for v in (j, k):
                 # (Rᵀ ray)·u = ray·(R u): one small matrix product per view instead of rotating every ray
                 # a focal × m divides the rays' x, y by m
