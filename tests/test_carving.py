@@ -147,3 +147,26 @@ def test_a_solid_turned_a_quarter_against_the_hull_is_turned_back_before_the_cli
     assert best_quarter_turn(hull_kept_fractions(hull_x, hull_x, 32, 1.01, 8000), 0.1) == 0
     assert best_quarter_turn([0.50, 0.55, 0.5, 0.5], 0.1) == 0
     assert best_quarter_turn([0.50, 0.55, 0.7, 0.5], 0.1) == 2
+
+
+def test_silhouette_scores_are_each_views_iou_of_the_mesh_and_the_mask():
+    # a cube's mesh seen by three cameras against the exact masks of a sphere through it: the IoU of the
+    # rasterised cube with each mask, 1 for the masks of the cube itself, 0 for an empty mask or no faces
+    from rpg_cli.mesh.marching import extract_mesh
+    from rpg_cli.mesh.volume import decode_dense
+    from rpg_cli.stages.extract import silhouette_scores
+    from rpg_cli.render.raster import rasterize
+
+    masks, w2c, K = _sphere_views()
+    vol = decode_dense(lambda X: 0.5 - X.abs().amax(-1), 32, bounds=1.01)  # the cube of half-size 0.5
+    v, f = extract_mesh(vol.grid, bounds=1.01)
+    sil = torch.stack([torch.isfinite(rasterize(v.float(), f, K[i].float(), w2c[i].float(), 96, 96)[0]) for i in range(3)])
+    own = silhouette_scores(v, f, sil, w2c, K)
+    assert torch.allclose(own, torch.ones(3, dtype=own.dtype))
+    s = silhouette_scores(v, f, masks, w2c, K)
+    expect = torch.tensor([float((sil[i] & masks[i]).sum() / (sil[i] | masks[i]).sum()) for i in range(3)], dtype=s.dtype)
+    assert torch.allclose(s, expect) and bool((s > 0.3).all() and (s < 0.95).all())
+    empty = masks.clone()
+    empty[1] = False
+    assert float(silhouette_scores(v, f, empty, w2c, K)[1]) == 0.0  # nothing in common with an empty mask
+    assert bool((silhouette_scores(v, f[:0], masks, w2c, K) == 0).all())

@@ -381,3 +381,43 @@ def test_hull_clip_keeps_the_mesh_inside_the_masks_cones(base, tmp_path):
     none = run_pipeline(replace(hull, mask_refine="none"), tmp_path / "n", until="extract")
     assert none.artifacts["extract"].header["params"]["hull_clip"] is False
     assert set(none.artifacts["extract"].header["inputs"]) == {"denoise"}
+
+
+def test_candidates_keep_the_sample_that_agrees_best_with_the_silhouettes(base, tmp_path):
+    """`--candidates N`: modulate draws one noise per seed seed … seed+N−1 (the first is the single run's),
+    denoise carries all N, and extract keeps the one whose coarse solid has the best mean silhouette IoU
+    (recorded with every score); one candidate keeps the earlier keys; a run without views cannot choose."""
+    from rpg_cli.errors import InputError
+    from rpg_cli.stages.extract import candidate_scores, latents_to_mesh
+
+    hull = replace(base, mask_refine="hull", octree_resolution=32, color="none")
+    wd = tmp_path / "w"
+    one = run_pipeline(hull, wd)
+    from rpg_cli.stages.common import StageContext
+
+    ctx = StageContext(params=replace(hull, candidates=3), device="cpu")
+    three = run_pipeline(replace(hull, candidates=3), wd, ctx=ctx)
+    assert computed(three) == ["modulate", "denoise", "extract"]
+    z_noise = np.asarray(three.artifacts["modulate"]["z_noise"])
+    assert z_noise.shape[0] == 3
+    np.testing.assert_array_equal(z_noise[0], np.asarray(one.artifacts["modulate"]["z_noise"]))
+    assert not np.array_equal(z_noise[1], z_noise[2])
+    z = torch.from_numpy(np.asarray(three.artifacts["denoise"]["z_data"]))
+    assert z.shape[0] == 3
+    meta = three.artifacts["extract"].header["meta"]
+    scores = meta["candidate_iou"]
+    assert len(scores) == 3 and meta["candidate"] == int(np.argmax(scores)) and meta["candidate_seed"] == meta["candidate"]
+    # the scores are the candidates' own: recomputed from the stage's inputs, and the mesh is the chosen one's
+    rec, seg = three.artifacts["reconstruct"], three.artifacts["segment"]
+    views = (seg["recon_masks"], rec["w2c"], rec["intrinsics"])
+    params = three.artifacts["extract"].header["params"]
+    again, _ = candidate_scores(ctx, z, params, views, hull=views)
+    assert [round(float(x), 4) for x in again] == scores
+    v, f, _, _ = latents_to_mesh(ctx, z[meta["candidate"]], params, hull=views)
+    np.testing.assert_array_equal(np.asarray(three.artifacts["extract"]["vertices"]), v.numpy().astype(np.float32))
+    assert "candidates" not in one.artifacts["modulate"].header["params"]
+    assert computed(run_pipeline(hull, wd)) == []  # one candidate: the earlier artifacts, by their keys
+    with pytest.raises(InputError, match="--candidates"):
+        replace(hull, candidates=0).validate()
+    with pytest.raises(InputError, match="--candidates"):
+        RunParams(cloud="c.ply", candidates=2).validate()

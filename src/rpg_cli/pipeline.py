@@ -9,7 +9,8 @@
     7. denoise      the multi-view DiT from Z_noise (t: 0 → 1) with classifier-free guidance
     8. extract      SDF decoded on a grid (hierarchically; where the cameras come from the masks, turned by
                     the quarter turn about +Y that fits the masks' visual hull, then clipped to it),
-                    marching cubes at 0
+                    marching cubes at 0; with `--candidates N`, of the N samples the one whose solid
+                    agrees best with the input silhouettes
 
 then the output steps, cached the same way (`OUTPUT_STEPS`):
     color           vertex colours from the input views (or the cloud's nearest points) for the mesh
@@ -105,6 +106,9 @@ class RunParams:
     recommended scale (`rpg.guidance` in its config.yaml; 5.0, Hunyuan3D-2.1's default, otherwise)."""
     seed: int = 0
     """Seed of the random tokens R (padding and interpolation)."""
+    candidates: int = 1
+    """Samples generated from seeds `seed` … `seed + candidates − 1`; `extract` keeps the one whose solid agrees
+    best with the input views' silhouettes (mean IoU through the run's cameras, `extract.silhouette_scores`)."""
     octree_resolution: int = 256
     """Grid resolution of the SDF for marching cubes."""
     hierarchical: bool = True
@@ -166,6 +170,11 @@ class RunParams:
             raise InputError(f"--mapping: unknown mapping {self.mapping!r}; choose one of {', '.join(MAPPINGS)}")
         if self.order not in (1, 2, 3):
             raise InputError(f"--order: must be 1, 2 or 3, got {self.order}")
+        if not 1 <= self.candidates <= 16:
+            raise InputError(f"--candidates: must be in 1..16, got {self.candidates}")
+        if self.candidates > 1 and not self.images:
+            raise InputError("--candidates: choosing among samples needs input views (their silhouettes); "
+                             "this run has none")
         if not 1 <= self.steps <= 1000:
             raise InputError(f"--steps: must be in 1..1000, got {self.steps}")
         if self.inversion_steps is not None and not 1 <= self.inversion_steps <= 1000:

@@ -29,7 +29,7 @@ INIT_LABELS = {
 
 #: Run parameters that belong to a row's record (its "parameters" columns), in CSV order.
 PARAM_COLUMNS = (
-    "init", "mapping", "c_min", "scale", "steps", "inversion_steps", "order", "guidance", "seed",
+    "init", "mapping", "c_min", "scale", "steps", "inversion_steps", "order", "guidance", "seed", "candidates",
     "octree_resolution", "knn", "query_tokens", "diffusion", "recon_kind", "align",
 )
 
@@ -185,6 +185,7 @@ class BenchSpec:
             "order": b.order,
             "guidance": b.guidance,
             "seed": b.seed,
+            "candidates": b.candidates,
             "octree_resolution": b.octree_resolution,
             "samples": self.samples,
             "threshold": self.threshold,
@@ -234,6 +235,8 @@ def param_hash(params: RunParams, spec: BenchSpec, weights_ids: Mapping[str, str
     """12 hex digits identifying everything that changes one row's numbers (not device, not paths)."""
     # `dtype` as resolved per checkpoint is in `weights_ids` (`auto` and what it resolves to share rows)
     rec = {k: v for k, v in asdict(params).items() if k not in ("images", "device", "weights", "recon_weights", "dtype")}
+    if rec.get("candidates") == 1:
+        del rec["candidates"]  # added later: one sample keeps the rows' earlier hashes
     rec["images"] = [Path(f).name for f in params.images]
     rec["gt_points"] = bool(params.gt_points)
     rec["gt_cameras"] = bool(params.gt_cameras)

@@ -1,5 +1,6 @@
 """7. denoise: the (multi-view) DiT from Z_noise (t = 0) to data (t = 1), RF-Solver of the run's
-order, classifier-free guidance (unconditional = all-zero context), method.md §2, §5."""
+order, classifier-free guidance (unconditional = all-zero context), method.md §2, §5. With `--candidates N`
+the N noises of `modulate` are denoised as one batch, Z_data `[N, T, C]`."""
 
 from __future__ import annotations
 
@@ -31,7 +32,9 @@ def weights(p, ctx: StageContext) -> dict[str, str]:
 
 def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, Any]) -> StageOutput:
     z = torch.from_numpy(np.asarray(inputs["modulate"]["z_noise"], np.float32)).to(ctx.device)
+    batch = z if z.ndim == 3 else z[None]  # [N, T, C] candidates, or one sample [T, C]
     v = velocity_for(ctx, inputs, params, guidance=params["guidance"])
-    res = sample(v, z[None], uniform_grid(params["steps"]), order=params["order"], return_nfe=True,
+    res = sample(v, batch, uniform_grid(params["steps"]), order=params["order"], return_nfe=True,
                  callback=lambda i, n: ctx.progress("denoise", i, n))
-    return StageOutput(arrays={"z_data": res.x[0].float().cpu().numpy()}, nfe=int(v.rows))
+    out = res.x.float().cpu()
+    return StageOutput(arrays={"z_data": (out if z.ndim == 3 else out[0]).numpy()}, nfe=int(v.rows))

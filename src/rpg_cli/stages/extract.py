@@ -7,7 +7,12 @@ silhouette's cone, so whatever the shape model's prior puts outside a cone (a wi
 not show) is cut away, and a solid inside every cone is unchanged. The clipped field is what the
 hierarchical decoding refines, so the cut is as fine as the grid. The canonical frame is fixed only up to
 quarter turns about +Y, so the solid is first turned by the quarter turn that fits it to the hull
-(`best_quarter_turn`), which also puts it in the frame of the cameras the colour stage projects with."""
+(`best_quarter_turn`), which also puts it in the frame of the cameras the colour stage projects with.
+
+With `--candidates N`, `denoise` hands over N samples; each is meshed coarsely as it would be meshed (turned
+and clipped), seen through the run's cameras, and the one with the best mean silhouette IoU against the input
+masks is extracted (`candidate_scores`; test-time use of the masks: a sample that lost a chair's back or grew
+a limb the views do not show scores lower)."""
 
 from __future__ import annotations
 
@@ -56,7 +61,7 @@ def clips_to_hull(p) -> bool:
 
 
 def inputs(p) -> tuple[str, ...]:
-    return ("denoise", "segment", "reconstruct") if clips_to_hull(p) else ("denoise",)
+    return ("denoise", "segment", "reconstruct") if clips_to_hull(p) or p.candidates > 1 else ("denoise",)
 
 
 def params(p, ctx: StageContext) -> dict[str, Any]:
@@ -73,6 +78,8 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
         "level": 0.0,
         "keep_floaters": p.keep_floaters,
         "max_faces": p.max_faces,
+        **({"candidates": {"resolution": CANDIDATE_RESOLUTION, "score": "mean_silhouette_iou"}}
+           if p.candidates > 1 else {}),
     }
 
 
@@ -152,42 +159,55 @@ def turned(sdf_fn, k: int):
     return fn
 
 
-def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[str, Any], hull=None):
-    """DiT-space latents `[T, C]` → (vertices [V, 3], faces [F, 3], decoder queries, clip report). `hull`:
-    (masks, w2c, K) of the views whose visual hull clips the field (`hull_clipped`, with the settings of
-    `params["hull_clip"]`: first turned by the quarter turn about +Y that fits it to the hull,
-    `best_quarter_turn`; skipped when it would keep less than `keep_min` of the solid), or None; the report
-    gives the kept fractions (per quarter turn, and of the turn taken), the turn and whether it clipped."""
+def decoded_field(ctx: StageContext, z_scaled: torch.Tensor):
+    """DiT-space latents `[T, C]` → (the VAE's SDF function of points `[..., 3]`, the decoder's batch size)."""
     from rpg_cli.mesh.budget import decode_batch_size
-    from rpg_cli.mesh.marching import decimate, extract_mesh, remove_floaters
-    from rpg_cli.mesh.volume import decode_dense, decode_hierarchical
 
     model = ctx.shape_model()
     vae = model.vae
     dtype = next(vae.parameters()).dtype
     with torch.no_grad():
         tokens = vae.decode((z_scaled / float(model.scale_factor)).to(ctx.device, dtype)[None])
-    fn = vae.sdf_fn(tokens)
-    R = int(params["octree_resolution"])
     # chunks of the grid sized to the free GPU memory on CUDA (8000 points on the CPU): same values either way
     cfg = vae.config
     batch = decode_batch_size(ctx.device, cfg.width // cfg.geo_decoder_downsample_ratio,
                               cfg.heads // cfg.geo_decoder_downsample_ratio, tokens.shape[1], tokens.element_size())
+    return vae.sdf_fn(tokens), batch
+
+
+def fitted_to_hull(fn, field, params: Mapping[str, Any], batch: int):
+    """The solid `fn` turned by the quarter turn about +Y that fits the hull `field` best, then clipped to it
+    (`params["hull_clip"]`'s settings; skipped when it would keep less than `keep_min`) -> (field function, clip
+    report: kept fractions per turn and of the turn taken, the turn, whether it clipped; decoder queries)."""
+    hc = params["hull_clip"]
+    check = min(int(params["octree_resolution"]), int(hc["check_resolution"]))
+    kept = hull_kept_fractions(fn, field, check, params["bounds"], batch)
+    k = best_quarter_turn(kept, float(hc["turn_min_gain"]))
+    clipped = kept[k] >= float(hc["keep_min"])
+    k = k if clipped else 0  # no clip, no turn: the solid stays as generated
+    clip = {"hull_kept": round(kept[k], 4), "hull_kept_turns": [round(x, 4) for x in kept],
+            "hull_turn_deg": 90 * k, "hull_clipped": clipped}
+    if clipped:
+        fn = hull_clipped(turned(fn, k), field, slope=float(hc["slope"]))
+    return fn, clip, (check + 1) ** 3
+
+
+def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[str, Any], hull=None):
+    """DiT-space latents `[T, C]` → (vertices [V, 3], faces [F, 3], decoder queries, clip report). `hull`:
+    (masks, w2c, K) of the views whose visual hull clips the field (`hull_clipped`, with the settings of
+    `params["hull_clip"]`: first turned by the quarter turn about +Y that fits it to the hull,
+    `best_quarter_turn`; skipped when it would keep less than `keep_min` of the solid), or None; the report
+    gives the kept fractions (per quarter turn, and of the turn taken), the turn and whether it clipped."""
+    from rpg_cli.mesh.marching import decimate, extract_mesh, remove_floaters
+    from rpg_cli.mesh.volume import decode_dense, decode_hierarchical
+
+    fn, batch = decoded_field(ctx, z_scaled)
+    R = int(params["octree_resolution"])
     clip: dict[str, Any] = {}
     check_queries = 0
     if hull is not None:  # the settings are the stage's parameters (`params["hull_clip"]`, see `params`)
-        hc = params["hull_clip"]
-        field = hull_field(*hull, margin_px=float(hc["margin_px"]))
-        check = min(R, int(hc["check_resolution"]))
-        kept = hull_kept_fractions(fn, field, check, params["bounds"], batch)
-        check_queries = (check + 1) ** 3
-        k = best_quarter_turn(kept, float(hc["turn_min_gain"]))
-        clipped = kept[k] >= float(hc["keep_min"])
-        k = k if clipped else 0  # no clip, no turn: the solid stays as generated
-        clip = {"hull_kept": round(kept[k], 4), "hull_kept_turns": [round(x, 4) for x in kept],
-                "hull_turn_deg": 90 * k, "hull_clipped": clipped}
-        if clipped:
-            fn = hull_clipped(turned(fn, k), field, slope=float(hc["slope"]))
+        field = hull_field(*hull, margin_px=float(params["hull_clip"]["margin_px"]))
+        fn, clip, check_queries = fitted_to_hull(fn, field, params, batch)
     if params["hierarchical"]:
         vol = decode_hierarchical(fn, R, bounds=params["bounds"], level=params["level"], band=params.get("band", 0.95),
                                   batch_size=batch)
@@ -201,14 +221,68 @@ def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[s
     return v, f, vol.num_queries + check_queries, clip
 
 
+CANDIDATE_RESOLUTION = 32
+"""The grid on which `--candidates` are meshed to be scored against the silhouettes (33³ decoder queries each)."""
+
+
+def silhouette_scores(vertices: torch.Tensor, faces: torch.Tensor, masks: torch.Tensor, w2c: torch.Tensor,
+                      K: torch.Tensor) -> torch.Tensor:
+    """A mesh (vertices `[N, 3]`, faces `[F, 3]`) seen through cameras w2c `[V, 4, 4]`, K `[V, 3, 3]` (mask
+    pixels) against the masks `[V, H, W]` -> `[V]` the silhouette IoU per view (0 where either is empty)."""
+    from rpg_cli.render.raster import rasterize
+
+    V, H, W = masks.shape
+    out = torch.zeros(V, dtype=torch.float64)
+    if faces.shape[0] == 0:
+        return out
+    for i in range(V):
+        depth, _ = rasterize(vertices.float(), faces, K[i].float(), w2c[i].float(), W, H)
+        sil, m = torch.isfinite(depth), masks[i].bool()
+        union = int((sil | m).sum())
+        out[i] = int((sil & m).sum()) / union if union else 0.0
+    return out
+
+
+def candidate_scores(ctx: StageContext, z: torch.Tensor, params: Mapping[str, Any], views, hull=None):
+    """Candidates' latents `[N, T, C]` -> (`[N]` mean silhouette IoU over the views, decoder queries): each
+    solid as `latents_to_mesh` would mesh it (turned and clipped to `hull` where given), meshed on the
+    `CANDIDATE_RESOLUTION` grid and seen through the views `(masks, w2c, K)` (`silhouette_scores`)."""
+    from rpg_cli.mesh.marching import extract_mesh
+    from rpg_cli.mesh.volume import decode_dense
+
+    masks, w2c, K = (torch.as_tensor(np.asarray(x)) for x in views)
+    field = hull_field(*hull, margin_px=float(params["hull_clip"]["margin_px"])) if hull is not None else None
+    res = min(int(params["octree_resolution"]), CANDIDATE_RESOLUTION)
+    scores, queries = [], 0
+    for zi in z:
+        fn, batch = decoded_field(ctx, zi)
+        if field is not None:
+            fn, _, q = fitted_to_hull(fn, field, params, batch)
+            queries += q
+        vol = decode_dense(fn, res, bounds=params["bounds"], batch_size=batch)
+        queries += vol.num_queries
+        v, f = extract_mesh(vol.grid, bounds=params["bounds"], level=params["level"])
+        scores.append(float(silhouette_scores(v, f, masks.bool(), w2c.double(), K.double()).mean()))
+    return torch.tensor(scores, dtype=torch.float64), queries
+
+
 def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, Any]) -> StageOutput:
     z = torch.from_numpy(np.asarray(inputs["denoise"]["z_data"], np.float32))
-    hull = None
-    if params.get("hull_clip"):
+    hull = views = None
+    if params.get("hull_clip") or z.ndim == 3:
         rec = inputs["reconstruct"]
-        hull = (inputs["segment"]["recon_masks"], rec["w2c"], rec["intrinsics"])
+        views = (inputs["segment"]["recon_masks"], rec["w2c"], rec["intrinsics"])
+        hull = views if params.get("hull_clip") else None
+    chosen: dict[str, Any] = {}
+    score_queries = 0
+    if z.ndim == 3:  # `--candidates`: keep the sample that agrees best with the silhouettes (the first of equals)
+        scores, score_queries = candidate_scores(ctx, z, params, views, hull=hull)
+        best = int(torch.argmax(scores))  # argmax returns the first maximum
+        chosen = {"candidate": best, "candidate_seed": int(ctx.params.seed) + best,
+                  "candidate_iou": [round(float(x), 4) for x in scores]}
+        z = z[best]
     v, f, queries, clip = latents_to_mesh(ctx, z, params, hull=hull)
     return StageOutput(
         arrays={"vertices": v.numpy().astype(np.float32), "faces": f.numpy().astype(np.int64)},
-        meta={"decoder_queries": int(queries), "faces": int(f.shape[0]), **clip},
+        meta={"decoder_queries": int(queries + score_queries), "faces": int(f.shape[0]), **clip, **chosen},
     )

@@ -1,7 +1,9 @@
 """6. modulate: confidence → α, then Noise-Pad + interpolation (method.md §3).
 
 Z_noise = [√α·Z_inv + √(1−α)·R[:Q], R[Q:]], R [T, C] drawn once from `--seed`. Owns `--init`,
-`--mapping`, `--c-min`, `--scale` and `--seed`, so changing any of them never redoes the inversion.
+`--mapping`, `--c-min`, `--scale`, `--seed` and `--candidates`, so changing any of them never redoes the
+inversion. With `--candidates N` (N > 1), Z_noise is `[N, T, C]`: one per seed `seed` … `seed + N − 1`, the
+same Z_inv and α in each.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ def inputs(p) -> tuple[str, ...]:
 def params(p, ctx: StageContext) -> dict[str, Any]:
     cfg = shape_config(ctx)
     own = {"init": p.init, "seed": p.seed, "num_latents": latent_tokens(ctx), "channels": cfg.embed_dim}
+    if p.candidates > 1:  # absent at 1, so single-sample runs keep their keys
+        own["candidates"] = p.candidates
     if p.init == "interp":
         own.update(mapping=p.mapping, c_min=p.c_min, scale=p.scale)
     return own
@@ -36,7 +40,7 @@ def weights(p, ctx: StageContext) -> dict[str, str]:
 
 def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, Any]) -> StageOutput:
     T, C = params["num_latents"], params["channels"]
-    R = draw_noise(T, C, params["seed"])
+    n = int(params.get("candidates", 1))
     init = params["init"]
     z_inv = alpha = None
     if init != "random":
@@ -47,13 +51,13 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
             alpha = map_confidence(c, params["mapping"], c_min=params["c_min"], scale=params["scale"])
         else:
             alpha = torch.ones(Q)
-    z_noise = modulate(z_inv, alpha, R, init)
+    z_noise = torch.stack([modulate(z_inv, alpha, draw_noise(T, C, params["seed"] + i), init) for i in range(n)])
     q = 0 if z_inv is None else int(z_inv.shape[0])
     return StageOutput(
         arrays={
-            "z_noise": z_noise.numpy().astype(np.float32),
+            "z_noise": (z_noise[0] if n == 1 else z_noise).numpy().astype(np.float32),
             "alpha": (np.zeros(0, np.float32) if alpha is None else alpha.numpy().astype(np.float32)),
             "token_split": np.array([q, T - q], np.int64),
         },
-        meta={"inverted_tokens": q, "random_tokens": T - q},
+        meta={"inverted_tokens": q, "random_tokens": T - q, **({"candidates": n} if n > 1 else {})},
     )
