@@ -28,3 +28,20 @@ def test_decode_band_number_null_or_refused(tmp_path):
     assert read_shape_config(folder_with(tmp_path, "b", decode_band=None)).decode_band is None
     with pytest.raises(WeightsError, match=r"^\S*config.yaml: rpg.decode_band must be a positive number or null, got -1$"):
         read_shape_config(folder_with(tmp_path, "c", decode_band=-1))
+
+
+def test_candidates_recorded_defaulted_or_refused(tmp_path):
+    from rpg_cli.pipeline import RunParams, recommended_candidates
+
+    assert read_shape_config(str(SHIPPED.parent)).candidates == 3  # rpg-tiny chooses among 3 samples
+    one = folder_with(tmp_path, "a")
+    cfg = yaml.safe_load((Path(one) / SHAPE_SUBFOLDER / "config.yaml").read_text())
+    del cfg["rpg"]["candidates"]
+    (Path(one) / SHAPE_SUBFOLDER / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert read_shape_config(one).candidates == 1  # a checkpoint that records none: one sample
+    assert recommended_candidates(RunParams(images=("a.png",), weights=str(SHIPPED.parent))) == 3
+    assert recommended_candidates(RunParams(weights=str(SHIPPED.parent))) == 1  # no views to choose by
+    assert recommended_candidates(RunParams(images=("a.png",), init="inv", weights=str(SHIPPED.parent))) == 1
+    for bad in (0, 17, 2.5, True):
+        with pytest.raises(WeightsError, match=r"rpg.candidates must be an integer in 1..16"):
+            read_shape_config(folder_with(tmp_path, f"c{bad}", candidates=bad))

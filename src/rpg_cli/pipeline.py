@@ -106,9 +106,10 @@ class RunParams:
     recommended scale (`rpg.guidance` in its config.yaml; 5.0, Hunyuan3D-2.1's default, otherwise)."""
     seed: int = 0
     """Seed of the random tokens R (padding and interpolation)."""
-    candidates: int = 1
+    candidates: int | None = None
     """Samples generated from seeds `seed` … `seed + candidates − 1`; `extract` keeps the one whose solid agrees
-    best with the input views' silhouettes (mean IoU through the run's cameras, `extract.silhouette_scores`)."""
+    best with the input views' silhouettes (mean IoU through the run's cameras, `extract.candidate_scores`).
+    None: the shape checkpoint's `rpg.candidates` (1 if it records none) with input views, 1 without."""
     octree_resolution: int = 256
     """Grid resolution of the SDF for marching cubes."""
     hierarchical: bool = True
@@ -170,9 +171,9 @@ class RunParams:
             raise InputError(f"--mapping: unknown mapping {self.mapping!r}; choose one of {', '.join(MAPPINGS)}")
         if self.order not in (1, 2, 3):
             raise InputError(f"--order: must be 1, 2 or 3, got {self.order}")
-        if not 1 <= self.candidates <= 16:
+        if self.candidates is not None and not 1 <= self.candidates <= 16:
             raise InputError(f"--candidates: must be in 1..16, got {self.candidates}")
-        if self.candidates > 1 and not self.images:
+        if (self.candidates or 1) > 1 and not self.images:
             raise InputError("--candidates: choosing among samples needs input views (their silhouettes); "
                              "this run has none")
         if not 1 <= self.steps <= 1000:
@@ -310,6 +311,8 @@ def run_pipeline(
         params = replace(params, points_from=recommended_points_from(params))
     if params.mask_refine is None:
         params = replace(params, mask_refine=recommended_mask_refine(params))
+    if params.candidates is None:
+        params = replace(params, candidates=recommended_candidates(params))
     if ctx is None:
         ctx = StageContext(params=params, device=params.device)
     else:
@@ -400,6 +403,16 @@ def recommended_guidance(params: RunParams) -> float:
     from rpg_cli.stages.model_configs import shape_config
 
     return shape_config(StageContext(params=params)).guidance
+
+
+def recommended_candidates(params: RunParams) -> int:
+    """How many samples a run chooses among: the shape checkpoint's `rpg.candidates` (rpg-tiny records 3) where
+    there are input views to score them against and random tokens to differ in (not `--init inv`), else 1."""
+    from rpg_cli.stages.model_configs import shape_config
+
+    if not params.images or params.init == "inv":  # nothing to choose by, or nothing random to choose among
+        return 1
+    return shape_config(StageContext(params=params)).candidates
 
 
 def recommended_points_from(params: RunParams) -> str:

@@ -11,7 +11,7 @@ from typing import Any, Mapping, Sequence
 
 from rpg_cli.cache import file_digest
 from rpg_cli.errors import InputError
-from rpg_cli.pipeline import INITS, MAPPINGS, RunParams
+from rpg_cli.pipeline import INITS, MAPPINGS, RunParams, recommended_candidates
 
 BENCH_VERSION = 1
 """Part of every row's parameter hash: a change of the evaluation code never reuses old rows."""
@@ -294,6 +294,8 @@ def plan(spec: BenchSpec) -> tuple[list[str], list[PlannedRow]]:
             )
             try:
                 p.validate()
+                if p.candidates is None:  # the checkpoint's, per row (`inv` has nothing random to choose among)
+                    p = replace(p, candidates=recommended_candidates(p))
             except InputError as e:
                 raise InputError(f"{obj}: {e}") from None
             if dtypes is None:  # a dtype the device cannot run: exit 2 before any row runs

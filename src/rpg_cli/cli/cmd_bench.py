@@ -32,7 +32,7 @@ def bench(
     order: int = typer.Option(2, "--order", help="RF-Solver Taylor order for both directions (1, 2, 3)."),
     guidance: Optional[float] = typer.Option(None, "--guidance", help="Classifier-free guidance scale of denoising (inversion uses 1). Default: the checkpoint's recommended scale, 5.0 for Hunyuan3D-2.1 (rpg-tiny records its own)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the random tokens."),
-    candidates: int = typer.Option(1, "--candidates", help="Samples from seeds SEED … SEED+N−1; the mesh is the one whose solid agrees best with the input silhouettes (mean IoU through the run's cameras)."),
+    candidates: Optional[int] = typer.Option(None, "--candidates", help="Samples from seeds SEED … SEED+N−1; the mesh is the one whose solid agrees best with the input silhouettes (mean IoU through the run's cameras). Default: the checkpoint's rpg.candidates (rpg-tiny: 3)."),
     octree_resolution: int = typer.Option(256, "--octree-resolution", help="Marching-cubes grid resolution."),
     knn: int = typer.Option(15, "--knn", help="Nearest points of S averaged into a query's confidence."),
     query_tokens: Optional[int] = typer.Option(None, "--query-tokens", help="Inverted tokens for pad/interp (default: half the latent tokens)."),

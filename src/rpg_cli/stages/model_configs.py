@@ -42,6 +42,8 @@ class ShapeConfigSummary:
     (`decode_band: null`): the sign-change test alone, for a field that saturates away from the surface."""
     cpu_dtype: str | None = None
     """`rpg.cpu_dtype`: the dtype `--dtype auto` picks on a CPU that runs it natively (None: none recorded)."""
+    candidates: int = 1
+    """`rpg.candidates`: samples a run with input views chooses among by their silhouettes (`--candidates`)."""
 
 
 def shape_config(ctx: "StageContext") -> ShapeConfigSummary:
@@ -86,6 +88,7 @@ def read_shape_config(folder: str) -> ShapeConfigSummary:
             guidance=float(rpg.get("guidance", 5.0)),
             decode_band=_decode_band(rpg.get("decode_band", 0.95), path),
             cpu_dtype=_cpu_dtype(rpg.get("cpu_dtype"), path),
+            candidates=_candidates(rpg.get("candidates", 1), path),
         )
     except WeightsError:  # already names the file and the field
         raise
@@ -100,6 +103,13 @@ def _decode_band(value: Any, path: Path) -> float | None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
         raise WeightsError(f"{path}: rpg.decode_band must be a positive number or null, got {value!r}")
     return float(value)
+
+
+def _candidates(value: Any, path: Path) -> int:
+    """`rpg.candidates`: an integer in 1..16."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 16:
+        raise WeightsError(f"{path}: rpg.candidates must be an integer in 1..16, got {value!r}")
+    return value
 
 
 def _find(d: Any, key: str) -> Any:
