@@ -183,18 +183,20 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     # the command line records measured pipeline defaults in the rpg block, which the pipeline reads
     cli_out = tmp_path / "shipped_cli"
     res = subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-v2", str(vae), str(export / "best.pt"),
-                          str(cli_out), "--set", "guidance=3", "--set", "decode_band=null", "--set", "cpu_dtype=fp32"],
+                          str(cli_out), "--set", "guidance=3", "--set", "decode_band=null", "--set", "cpu_dtype=fp32",
+                          "--set", "candidates=3"],
                          capture_output=True, text=True, env=env)
     assert res.returncode == 0, res.stderr
     from rpg_cli.stages.model_configs import read_shape_config
 
     summary = read_shape_config(str(cli_out))
-    assert (summary.guidance, summary.decode_band, summary.cpu_dtype) == (3.0, None, "fp32")
+    assert (summary.guidance, summary.decode_band, summary.cpu_dtype, summary.candidates) == (3.0, None, "fp32", 3)
     assert read_shape_config(str(out)).guidance == 5.0  # nothing recorded: Hunyuan3D-2.1's default
     bad = subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-v2", str(vae), str(export / "best.pt"),
                           str(tmp_path / "bad"), "--set", "steps=9"], capture_output=True, text=True, env=env)
     assert bad.returncode == 2 and "KEY one of guidance" in bad.stderr and not (tmp_path / "bad").exists()
-    for wrong, says in (("decode_band=-1", "decode_band"), ("cpu_dtype=fp8", "cpu_dtype"), ("guidance=high", "guidance")):
+    for wrong, says in (("decode_band=-1", "decode_band"), ("cpu_dtype=fp8", "cpu_dtype"), ("guidance=high", "guidance"),
+                        ("candidates=0", "candidates")):
         bad = subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-v2", str(vae), str(export / "best.pt"),
                               str(tmp_path / "bad"), "--set", wrong], capture_output=True, text=True, env=env)
         assert bad.returncode == 2 and says in bad.stderr and "Traceback" not in bad.stderr, bad.stderr

@@ -160,7 +160,7 @@ def ship_shape_v2(vae_best: Path, dit_best: Path, out: Path = SHAPE_DIR, dtype: 
     return out
 
 
-RPG_DEFAULT_KEYS = ("guidance", "decode_band", "cpu_dtype")
+RPG_DEFAULT_KEYS = ("guidance", "decode_band", "cpu_dtype", "candidates")
 """The measured pipeline defaults `shape-v2 --set` may record in the config's `rpg` block."""
 
 
@@ -191,13 +191,14 @@ def _shape_v2_args(argv: list[str]):
         extra[key] = yaml.safe_load(value)
     try:  # the pipeline's own checks of these keys, before anything is written
         from rpg_cli.errors import WeightsError
-        from rpg_cli.stages.model_configs import _cpu_dtype, _decode_band
+        from rpg_cli.stages.model_configs import _candidates, _cpu_dtype, _decode_band
 
         if "guidance" in extra and (isinstance(extra["guidance"], bool) or not isinstance(extra["guidance"], (int, float))
                                     or not extra["guidance"] > 0):
             raise WeightsError(f"--set: rpg.guidance must be a positive number, got {extra['guidance']!r}")
         _decode_band(extra.get("decode_band"), Path("--set"))
         _cpu_dtype(extra.get("cpu_dtype"), Path("--set"))
+        _candidates(extra.get("candidates", 1), Path("--set"))
     except WeightsError as e:
         ap.error(str(e))
     args.rpg_extra = extra or None
