@@ -31,6 +31,7 @@ def main() -> None:
     ap.add_argument("--weights", default=None)
     ap.add_argument("--recon-weights", default=None)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--candidates", type=int, default=None, help="default: the shape checkpoint's rpg.candidates")
     args = ap.parse_args()
 
     import torch
@@ -45,6 +46,7 @@ def main() -> None:
     params = RunParams(
         images=tuple(map(str, files)), view_ids=tuple(ids), steps=args.steps,
         octree_resolution=args.octree_resolution, weights=args.weights, recon_weights=args.recon_weights,
+        candidates=args.candidates,
     ).validate()
     net_time: dict[str, float] = defaultdict(float)
 

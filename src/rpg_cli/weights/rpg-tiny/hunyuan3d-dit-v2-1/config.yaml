@@ -82,7 +82,7 @@ image_processor:
 rpg:
   cpu_dtype: bf16  # --dtype auto on a native-bf16 CPU (tools/bench_dtype.py: same CD/F as fp32, decoding 1.35x faster)
   guidance: 1.0  # recommended CFG scale for rpg-tiny (tools/bench_guidance.py: w = 1 beats 2 and 5)
-  candidates: 3  # samples chosen among by their silhouettes (rpg bench --candidates 3 against 1: examples interp CD 0.051 -> 0.049, real 0.156 -> 0.139)
+  candidates: 3  # samples chosen among by their silhouettes (rpg bench --candidates 3 against 1: examples interp CD 0.051 -> 0.049, real 0.156 -> 0.139, 25 test renders 0.084 -> 0.082)
   decode_band: null  # hierarchical decoding refines where the sign changes (tools/bench_vae.py --band none: half the queries of band 0.5, |dCD| < 1e-3)
   multiview: true
   max_views: 4
