@@ -421,3 +421,22 @@ def test_candidates_keep_the_sample_that_agrees_best_with_the_silhouettes(base, 
         replace(hull, candidates=0).validate()
     with pytest.raises(InputError, match="--candidates"):
         RunParams(cloud="c.ply", candidates=2).validate()
+
+
+def test_reconstruct_reports_the_chosen_candidate(base, tmp_path):
+    import json
+
+    args = ["reconstruct", str(OBJ), "--views", "9,18", "--steps", "2", "--octree-resolution", "32",
+            "--weights", base.weights, "--recon-weights", base.recon_weights, "--mask-refine", "hull", "--no-color"]
+    res = CliRunner().invoke(app, [*args, "--candidates", "2", "--json", "-o", str(tmp_path / "a.ply")])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    chosen = doc["candidates"]
+    assert doc["params"]["candidates"] == 2 and len(chosen["ious"]) == 2
+    assert chosen["index"] == max(range(2), key=lambda i: (chosen["ious"][i], -i)) and chosen["seed"] == chosen["index"]
+    res = CliRunner().invoke(app, [*args, "--candidates", "2", "-o", str(tmp_path / "a.ply")])
+    assert res.exit_code == 0 and f"sample: seed {chosen['seed']} of 2 candidates" in res.output
+    one = json.loads(CliRunner().invoke(app, [*args, "--json", "-o", str(tmp_path / "b.ply")]).stdout)
+    assert one["candidates"] is None and one["params"]["candidates"] == 1  # the random model records none
+    res = CliRunner().invoke(app, [*args, "--candidates", "0", "-o", str(tmp_path / "c.ply")])
+    assert res.exit_code == 2 and "--candidates" in res.output and not (tmp_path / "c.ply").exists()

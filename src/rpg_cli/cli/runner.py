@@ -168,8 +168,13 @@ def execute(
     color = color_summary(result)
     for note in (color or {}).get("notes", []):
         warn(f"colour: {note}")
+    chosen = candidate_summary(result)
     if not quiet:
         CONSOLE.print(summary_table(result))
+        if chosen is not None:
+            ious = " / ".join(f"{x:.2f}" for x in chosen["ious"])
+            CONSOLE.print(f"sample: seed {chosen['seed']} of {len(chosen['ious'])} candidates "
+                          f"(mean silhouette IoU {ious})")
         if color_table(color) is not None:
             CONSOLE.print(color_table(color))
         for name, path in outputs.items():
@@ -183,11 +188,22 @@ def execute(
         ],
         "cache_hits": sum(r.cached for r in result.records),
         "color": color,
+        "candidates": chosen,
         "params": {k: v for k, v in _record(params).items() if k != "device"},
         "device": params.device,
         "dtypes": dict(result.dtypes),
     }
     return summary, result
+
+
+def candidate_summary(result) -> dict[str, Any] | None:
+    """`--candidates`: which sample extract kept (its index and seed) and every candidate's mean silhouette IoU;
+    None for a single sample."""
+    ext = result.artifacts.get("extract")
+    meta = ext.header.get("meta", {}) if ext is not None else {}
+    if "candidate_iou" not in meta:
+        return None
+    return {"index": meta["candidate"], "seed": meta["candidate_seed"], "ious": meta["candidate_iou"]}
 
 
 def _record(params: RunParams) -> dict[str, Any]:
