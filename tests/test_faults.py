@@ -403,3 +403,29 @@ def test_full_disk_is_one_line_and_loses_nothing(random_models, reference, tmp_p
     assert len(list(wd.glob("*.npz"))) == cached
     monkeypatch.setattr(os, "fsync", real_fsync)
     resume_and_compare(random_models, reference, out, wd)
+
+
+def test_a_signal_that_c_code_turned_into_another_error_is_still_a_clean_stop():
+    # a SIGINT's exception raised while torch's C code calls back into Python can come out as another error
+    # ("ValueError: could not determine the shape of object type 'torch.storage.UntypedStorage'", seen once in
+    # the random-moment test on a loaded machine): the run was stopped by the signal all the same, so it exits
+    # 130 with the clean-stop line, not 1 with "internal error"; the same error without a signal stays internal
+    import typer
+
+    from rpg_cli.cli.common import EXIT_INTERNAL, EXIT_INTERRUPTED, run_guarded
+
+    def interrupted_inside_c():
+        try:
+            os.kill(os.getpid(), signal.SIGINT)  # rpg's handler raises RunInterrupted here
+            time.sleep(5)
+        except KeyboardInterrupt:
+            raise ValueError("could not determine the shape of object type 'torch.storage.UntypedStorage'") from None
+        raise AssertionError("the signal never arrived")
+
+    def broken():
+        raise ValueError("could not determine the shape of object type 'torch.storage.UntypedStorage'")
+
+    for body, code in ((interrupted_inside_c, EXIT_INTERRUPTED), (broken, EXIT_INTERNAL), (interrupted_inside_c, EXIT_INTERRUPTED)):
+        with pytest.raises(typer.Exit) as e:
+            run_guarded(body)
+        assert e.value.exit_code == code, body.__name__

@@ -42,13 +42,15 @@ class RunTerminated(RunInterrupted):
     """SIGTERM while a command runs (a job scheduler's stop): the same clean stop as SIGINT, exit 143."""
 
 
-_PHASE = {"now": "starting"}
+_PHASE: dict[str, Any] = {"now": "starting", "stop": None}
+"""`now`: the command's phase; `stop`: the stop a signal raised during it (RunInterrupted or RunTerminated)."""
 
 
 def on_sigint(signum: int, frame: Any) -> None:
     """rpg's SIGINT handler: interrupt a running command; once its work is done, let it exit normally."""
     if _PHASE["now"] == "done":
         return
+    _PHASE["stop"] = RunInterrupted
     raise RunInterrupted()
 
 
@@ -56,6 +58,7 @@ def on_sigterm(signum: int, frame: Any) -> None:
     """rpg's SIGTERM handler: stop like SIGINT (temporaries cleaned, lock released), exit 143."""
     if _PHASE["now"] == "done":
         return
+    _PHASE["stop"] = RunTerminated
     raise RunTerminated()
 
 
@@ -74,7 +77,7 @@ def run_guarded(fn: Callable[[], Any], verbose: bool = False) -> Any:
         prev_term = signal.getsignal(signal.SIGTERM)
         signal.signal(signal.SIGINT, on_sigint)
         signal.signal(signal.SIGTERM, on_sigterm)
-    _PHASE["now"] = "running"
+    _PHASE["now"], _PHASE["stop"] = "running", None
     try:
         return _guarded(fn, verbose)
     finally:
@@ -93,15 +96,25 @@ def _guarded(fn: Callable[[], Any], verbose: bool) -> Any:
     except InputError as e:
         fail(str(e), EXIT_INPUT)
     except KeyboardInterrupt as e:
-        what = "terminated" if isinstance(e, RunTerminated) else "interrupted"
-        CONSOLE.print(f"[bold yellow]{what}:[/] stopped cleanly; rerun the same command to resume", soft_wrap=True)
-        raise typer.Exit(EXIT_TERMINATED if isinstance(e, RunTerminated) else EXIT_INTERRUPTED)
+        _stopped(RunTerminated if isinstance(e, RunTerminated) else RunInterrupted)
     except MemoryError:
         fail("out of memory; try a lower --octree-resolution or fewer views", EXIT_INTERNAL)
     except Exception as e:  # noqa: BLE001 - the last line of defence: never a bare traceback
+        if _PHASE["stop"] is not None:
+            # the signal's exception, raised inside C code that calls back into Python, can come out as another
+            # (torch's tensor constructors turn it into "ValueError: could not determine the shape of object
+            # type ..."): the run was still stopped by the signal, and cleaned up on the way out the same
+            _stopped(_PHASE["stop"])
         if verbose or os.environ.get("RPG_TRACEBACK"):
             traceback.print_exc(file=sys.stderr)
         fail(f"internal error: {type(e).__name__}: {e} (rerun with -v for the traceback)", EXIT_INTERNAL)
+
+
+def _stopped(stop: type) -> NoReturn:
+    """The clean stop after SIGINT (exit 130) or SIGTERM (`RunTerminated`, 143): one line, the work dir kept."""
+    what = "terminated" if stop is RunTerminated else "interrupted"
+    CONSOLE.print(f"[bold yellow]{what}:[/] stopped cleanly; rerun the same command to resume", soft_wrap=True)
+    raise typer.Exit(EXIT_TERMINATED if stop is RunTerminated else EXIT_INTERRUPTED)
 
 
 def emit_json(obj: dict[str, Any]) -> None:
