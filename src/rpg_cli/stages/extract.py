@@ -229,6 +229,7 @@ def silhouette_scores(vertices: torch.Tensor, faces: torch.Tensor, masks: torch.
                       K: torch.Tensor) -> torch.Tensor:
     """A mesh (vertices `[N, 3]`, faces `[F, 3]`) seen through cameras w2c `[V, 4, 4]`, K `[V, 3, 3]` (mask
     pixels) against the masks `[V, H, W]` -> `[V]` the silhouette IoU per view (0 where either is empty)."""
+    from rpg_cli.color.weights import silhouette_iou
     from rpg_cli.render.raster import rasterize
 
     V, H, W = masks.shape
@@ -237,9 +238,7 @@ def silhouette_scores(vertices: torch.Tensor, faces: torch.Tensor, masks: torch.
         return out
     for i in range(V):
         depth, _ = rasterize(vertices.float(), faces, K[i].float(), w2c[i].float(), W, H)
-        sil, m = torch.isfinite(depth), masks[i].bool()
-        union = int((sil | m).sum())
-        out[i] = int((sil & m).sum()) / union if union else 0.0
+        out[i] = silhouette_iou(torch.isfinite(depth), masks[i].bool())
     return out
 
 
