@@ -44,7 +44,7 @@ from rpg_cli.stages.reconstruct import _gt_cameras  # the dataset's cameras exac
 from rpg_cli.views import parse_views
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_recon import relative_rotation_errors_deg  # noqa: E402  (tools/ is not a package)
+from bench_recon import dataset_objects, relative_rotation_errors_deg  # noqa: E402  (tools/ is not a package)
 
 
 def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None) -> dict:
@@ -108,10 +108,7 @@ def main() -> None:
                 solver[key] = ast.literal_eval(value)
             except (ValueError, SyntaxError):
                 ap.error(f"--solver {item}: the value must be a Python literal")
-    objects = sorted(p.parent for p in a.dataset.glob("*/render_cond/transforms.json"))
-    if not objects:
-        print(f"error: {a.dataset}: no <object>/render_cond/transforms.json", file=sys.stderr)
-        sys.exit(2)
+    objects = dataset_objects(a.dataset)
     rows = {}
     for rc in objects:
         name = rc.parent.name

@@ -37,7 +37,7 @@ from rpg_cli.stages.reconstruct import _gt_cameras  # the dataset's cameras exac
 from rpg_cli.views import parse_views
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_recon import relative_rotation_errors_deg  # noqa: E402  (tools/ is not a package)
+from bench_recon import dataset_objects, relative_rotation_errors_deg  # noqa: E402  (tools/ is not a package)
 
 
 def turned(w2c: torch.Tensor, deg: float, draws: int, generator: torch.Generator) -> torch.Tensor:
@@ -89,10 +89,7 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     turns = [float(x) for x in a.turns.split(",")]
-    objects = sorted(p.parent for p in a.dataset.glob("*/render_cond/transforms.json"))
-    if not objects:
-        print(f"error: {a.dataset}: no <object>/render_cond/transforms.json", file=sys.stderr)
-        sys.exit(2)
+    objects = dataset_objects(a.dataset)
     rows = {}
     for rc in objects:
         rows[rc.parent.name] = r = score_object(rc, a.views, turns, a.draws)

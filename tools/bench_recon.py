@@ -71,6 +71,16 @@ def relative_rotation_errors_deg(w2c_pred: np.ndarray, w2c_gt: np.ndarray) -> li
     return out
 
 
+def dataset_objects(dataset: Path) -> list[Path]:
+    """The `<object>/render_cond/` folders (with a transforms.json) of a dataset folder, sorted; none is a
+    one-line error (exit 2)."""
+    objects = sorted(p.parent for p in dataset.glob("*/render_cond/transforms.json"))
+    if not objects:
+        print(f"error: {dataset}: no <object>/render_cond/transforms.json", file=sys.stderr)
+        sys.exit(2)
+    return objects
+
+
 def row_key(src: str, mode: str | None) -> str:
     return src if mode in (None, "none") else f"{src}+{mode}"
 
