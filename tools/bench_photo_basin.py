@@ -75,7 +75,7 @@ def score_object(rc: Path, views: str, turns: list[float], draws: int) -> dict:
         sol = float(photo_cost(prob, w2c_sol[None], K_sol[None], camera_centers(w2c_sol).norm(dim=-1)[None])[0])
     rel = float(np.median(relative_rotation_errors_deg(w2c_sol.numpy(), w2c_gt.numpy())))
     return {"basin": basin, "solution": sol, "rel_rot_err_median_deg": rel,
-            "true_cheaper": basin[str(turns[0])] < sol if turns[0] == 0 else None}
+            "true_cheaper": basin["0.0"] < sol}
 
 
 def main() -> None:
@@ -88,7 +88,10 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    turns = [float(x) for x in a.turns.split(",")]
+    try:
+        turns = sorted({0.0, *(float(x) for x in a.turns.split(","))})  # the true cameras (0°) are always scored
+    except ValueError:
+        ap.error(f"--turns {a.turns}: comma-separated degrees, e.g. 0,5,10,20,45,90")
     objects = dataset_objects(a.dataset)
     rows = {}
     for rc in objects:

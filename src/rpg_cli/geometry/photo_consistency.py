@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 
 from rpg_cli.checks import check_shape
-from rpg_cli.geometry.silhouette import outside_distance
+from rpg_cli.geometry.silhouette import outside_distance, sample_outside
 
 
 @dataclass(frozen=True)
@@ -116,15 +116,10 @@ def _project(X: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor)
 
 
 def _outside(prob: PhotoProblem, k: int, u: torch.Tensor, v: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-    """Outside distance (pixels) of projections `[B, N]` into view k: the map's value, plus the distance beyond
-    the image border; points behind the camera count as far outside."""
-    H, W = prob.dist_maps.shape[-2:]
-    uc, vc = u.clamp(0.5, W - 0.5), v.clamp(0.5, H - 0.5)
-    beyond = torch.sqrt((u - uc) ** 2 + (v - vc) ** 2 + 1e-12)
-    grid = torch.stack([uc / W * 2 - 1, vc / H * 2 - 1], -1).reshape(1, -1, 1, 2)
-    d = F.grid_sample(prob.dist_maps[k][None, None], grid, mode="bilinear", padding_mode="border",
-                      align_corners=False).reshape(u.shape)
-    return torch.where(z > 1e-3, d + beyond, torch.full_like(d, 1e4))
+    """Outside distance (pixels, `silhouette.sample_outside`) of projections `[B, N]` into view k; points behind
+    the camera count as far outside."""
+    d = sample_outside(prob.dist_maps[k][None], torch.stack([u, v], -1).reshape(1, -1, 2)).reshape(u.shape)
+    return torch.where(z > 1e-3, d, torch.full_like(d, 1e4))
 
 
 def _max_outside(prob, R, t, K, X: torch.Tensor, views: list[int]) -> torch.Tensor:
