@@ -131,3 +131,25 @@ def test_weight_ema_warms_up_averages_and_resumes_only_at_its_step(tmp_path):
     assert fresh.load(tmp_path / "ema.pt", step=7)
     assert fresh.updates == e.updates and torch.equal(fresh.shadow["weight"], e.shadow["weight"])
     assert not T.WeightEMA(m, 0.9).load(tmp_path / "missing.pt", step=7)
+
+
+def test_family_repeats_list_the_chosen_families_k_times():
+    plan = ["chair", "box", "fish"]  # item i is plan[i % 3]
+    items = np.asarray([0, 1, 2, 3, 4, 5, 7])  # chair, box, fish, chair, box, fish, box
+    rows = np.arange(len(items))
+    out = T.repeated_rows(rows, items, plan, {"legacy": 3, "box": 2})
+    counts = np.bincount(out, minlength=len(rows))
+    assert counts.tolist() == [3, 2, 1, 3, 2, 1, 2]  # chairs (legacy) 3x, boxes 2x, fish once
+    assert out[: len(rows)].tolist() == rows.tolist()  # the rows first, in order: the cursor permutes
+    assert T.repeated_rows(rows, items, plan, {}) is rows
+    # a family named itself wins over its group
+    assert np.bincount(T.repeated_rows(rows, items, plan, {"legacy": 3, "chair": 1})).tolist() == [1] * 7
+
+
+def test_family_repeat_specs_are_checked(capsys):
+    assert T.parse_family_repeats(["legacy=3", "box=2"]) == {"legacy": 3, "box": 2}
+    for bad in ("legacy", "nope=2", "box=0", "box=x"):
+        with pytest.raises(SystemExit) as e:
+            T.parse_family_repeats([bad])
+        assert e.value.code == 2
+        assert "--family-repeat" in capsys.readouterr().err

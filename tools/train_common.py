@@ -325,6 +325,41 @@ def require_item_cameras(npz) -> None:
                          "with tools/make_world_data.py into a new --out")
 
 
+def parse_family_repeats(specs: list[str]) -> dict[str, int]:
+    """`NAME=K` strings (a family of the corpus, or a family group such as `legacy`) -> {NAME: K}, K ≥ 1;
+    a malformed one is a one-line SystemExit (exit 2 by argparse's convention)."""
+    from rpg_cli.corpus import CATEGORIES, FAMILY_GROUP
+
+    out: dict[str, int] = {}
+    names = set(CATEGORIES) | set(FAMILY_GROUP.values())
+    for spec in specs:
+        name, sep, k = spec.partition("=")
+        if not sep or name not in names or not k.isdigit() or int(k) < 1:
+            print(f"error: --family-repeat {spec!r}: need NAME=K with NAME a family or one of the groups "
+                  f"{sorted(set(FAMILY_GROUP.values()))} and K an integer >= 1", file=sys.stderr)
+            raise SystemExit(2)
+        out[name] = int(k)
+    return out
+
+
+def repeated_rows(rows: np.ndarray, items: np.ndarray, plan_families: list[str], repeats: dict[str, int]
+                  ) -> np.ndarray:
+    """Training rows with those of chosen families listed K times, so that one epoch of the data cursor draws
+    them K times as often: `rows` index `items` (plan items; item i is family `plan_families[i % F]`,
+    tools/make_world_data.py's rule), `repeats` maps a family or a family group to K (a family named itself
+    wins over its group). Order kept (rows first, then each extra copy), so the cursor's permutation is the
+    only randomness."""
+    from rpg_cli.corpus import FAMILY_GROUP
+
+    if not repeats:
+        return rows
+    F = len(plan_families)
+    fam = [plan_families[int(items[r]) % F] for r in rows]
+    k = np.asarray([repeats.get(f, repeats.get(FAMILY_GROUP.get(f, ""), 1)) for f in fam], np.int64)
+    extra = [rows[k > c] for c in range(1, int(k.max()))]
+    return np.concatenate([rows, *extra]) if extra else rows
+
+
 def stopped_line(state: RunState, stop: "StopFlag", timer: "Timer") -> str:
     """The last log line of a sitting: where it stopped, why (signal, time budget, end of schedule), best val."""
     why = "signal" if stop.stop else "time" if timer.over() else "done"

@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import copy
 import hashlib
+import json
 import sys
 import time
 from pathlib import Path
@@ -328,6 +329,9 @@ def main() -> None:
                     help="the share of steps whose targets are latents of half the tokens (the first T/2 farthest "
                          "points), as the pipeline's pad/interp encode and invert them; a run keeps its own (0 "
                          "before this option)")
+    ap.add_argument("--family-repeat", action="append", default=None, metavar="NAME=K",
+                    help="draw the train shapes of a family or family group (e.g. legacy) K times per epoch "
+                         "(repeatable; the run keeps its own)")
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
     ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
@@ -386,6 +390,14 @@ def main() -> None:
         C.log(log, f"prepared: {len(lat)} train and {len(val_lat)} val shapes' latents")
         return
     rows = joined(views, lat)
+    n_shapes = len(rows)
+    if a.family_repeat is not None:  # a run keeps its own weighting (none before the option)
+        st.args["family_repeat"] = T.parse_family_repeats(a.family_repeat)
+    repeats = st.args.get("family_repeat") or {}
+    if repeats:
+        plan_families = json.loads((a.data / "train" / "plan.json").read_text())["families"]
+        rows = T.repeated_rows(rows, views.cat["item"], plan_families, repeats)
+        C.log(log, f"family repeats {repeats}: {n_shapes} shapes drawn as {len(rows)} per epoch")
     ema_w = T.WeightEMA(model, a.ema_decay)
     if ema_w.load(run / EMA_FILE, st.step):
         C.log(log, f"weight EMA resumed ({ema_w.updates} updates)")
@@ -399,7 +411,7 @@ def main() -> None:
     cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(rows), seed=a.seed)
     cursor.n = len(rows)  # shards written since the last sitting join here (the data set is fixed within one)
     C.log(log, f"size {a.size}: DiT {sum(p.numel() for p in model.dit.parameters()) / 1e6:.2f} M, conditioner "
-               f"{sum(p.numel() for p in model.cond.parameters()) / 1e6:.2f} M; {len(rows)} train shapes with views, "
+               f"{sum(p.numel() for p in model.cond.parameters()) / 1e6:.2f} M; {n_shapes} train shapes with views, "
                f"{len(joined(val_views, val_lat)) if len(val_views) else 0} val; bf16 {bf16}")
     for k, default in (("t_sampling", "uniform"), ("t_logit_mean", 0.0), ("t_logit_std", 1.0), ("pair_tokens", False),
                        ("half_tokens", 0.0)):
@@ -459,7 +471,7 @@ def main() -> None:
                 best, which = min((entry[k_raw], model), (entry[k_ema], averaged), key=lambda x: x[0])
                 if best < st.best_val:
                     st.best_val, st.best_step = best, st.step
-                    export(which, params, export_dir / "best.pt", a, vx, st, timer, len(rows),
+                    export(which, params, export_dir / "best.pt", a, vx, st, timer, n_shapes,
                            weights="ema" if which is averaged else "raw")
                 del averaged
             st.history.append(entry)
