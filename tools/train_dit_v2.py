@@ -337,6 +337,7 @@ def main() -> None:
     a = ap.parse_args()
     if a.half_tokens is not None and not 0.0 <= a.half_tokens <= 1.0:
         ap.error(f"--half-tokens: a share in [0, 1], got {a.half_tokens}")
+    family_repeat = T.parse_family_repeats(a.family_repeat) if a.family_repeat is not None else None  # before any work
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     run = a.run or T.CHECKPOINTS / f"dit_v2-{a.size}"
@@ -392,7 +393,7 @@ def main() -> None:
     rows = joined(views, lat)
     n_shapes = len(rows)
     if a.family_repeat is not None:  # a run keeps its own weighting (none before the option)
-        st.args["family_repeat"] = T.parse_family_repeats(a.family_repeat)
+        st.args["family_repeat"] = family_repeat
     repeats = st.args.get("family_repeat") or {}
     if repeats:
         plan_families = json.loads((a.data / "train" / "plan.json").read_text())["families"]
