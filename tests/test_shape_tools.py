@@ -470,3 +470,23 @@ def test_half_token_steps_train_on_the_pipelines_half_latents_and_the_ema_export
 
     cfg = yaml.safe_load((shipped / "hunyuan3d-dit-v2-1" / "config.yaml").read_text())
     assert cfg["rpg"]["training"]["dit"]["steps"] == 3
+    assert meta["val_step"] == 3 and cfg["rpg"]["training"]["dit"]["val_step"] == 3
+    assert cfg["rpg"]["training"]["dit"]["recipe"]["half_tokens"] == 1.0 and meta["recipe"]["pair_tokens"] is True
+
+
+def test_an_export_between_validations_records_the_latest_validation_and_the_recipe():
+    """A run stopped at 13,625 with validation every 200 steps: the export's val is step 13,600's (not NaN), and
+    the recipe (a resumed sitting keeps it) travels with the weights; the EMA and raw exports read their own keys."""
+    meta_of = load_tool("export_dit_ema")._meta
+    run = {"args": {"size": "s", "batch": 16, "lr": 4e-4, "pair_tokens": True, "family_repeat": {"legacy": 3},
+                    "t_sampling": "logit-normal", "half_tokens": None},
+           "cursor": {"n": 2284}, "elapsed": 10.0,
+           "history": [{"step": 13400, "val_ema_paired": 0.18, "val_paired": 0.19},
+                       {"step": 13600, "val_ema_paired": 0.17, "val_paired": 0.185},
+                       {"step": 13800, "val_ema_paired": 0.16}]}  # a later sitting's line must not count
+    m = meta_of(run, 13625, "tag")
+    assert m["val"] == 0.17 and m["val_step"] == 13600 and m["shapes"] == 2284
+    assert m["recipe"] == {"batch": 16, "pair_tokens": True, "family_repeat": {"legacy": 3}, "t_sampling": "logit-normal"}
+    assert meta_of(run, 13625, "tag", raw=True)["val"] == 0.185
+    never = meta_of({"args": {}, "history": [{"step": 5, "train": 1.0}]}, 5, "tag")
+    assert math.isnan(never["val"]) and never["val_step"] is None

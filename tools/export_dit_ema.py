@@ -43,16 +43,26 @@ def main() -> None:
 
 
 def _meta(run: dict, step: int, vae_tag: str, raw: bool = False) -> dict:
-    """The export's lineage, as a best.pt of the trainer records it (ship_tiny.py reads it): the weights' own
-    validation at this step where the run validated it, else NaN."""
+    """The export's lineage, as a best.pt of the trainer records it (ship_tiny.py reads it): the weights' latest
+    validation at or before this step (`val_step` says which; NaN where the run never validated), the rows an
+    epoch draws (`shapes`; more than the distinct shapes under `--family-repeat`) and the run's recipe."""
     args = run.get("args", {})
-    last = next((h for h in reversed(run.get("history", [])) if h.get("step") == step), {})
+    validated = [h for h in run.get("history", []) if h.get("step", step + 1) <= step]
     keys = ("val_paired", "val") if raw else ("val_ema_paired", "val_ema")
+    last = next((h for h in reversed(validated) if any(k in h for k in keys)), {})
     val = next((last[k] for k in keys if k in last), float("nan"))
-    return {"step": step, "val": float(val), "weights": "raw" if raw else "ema", "vae_tag": vae_tag,
-            "wall_s": float(run.get("elapsed", 0.0)), "shapes": int(run.get("cursor", {}).get("n", 0)),
-            "size": args.get("size"), "cond_dropout": args.get("cond_dropout"), "bf16": bool(args.get("bf16", False)),
-            "pair_tokens": bool(args.get("pair_tokens", False)), "views_per_sample": f"1-{D.MAX_VIEWS}"}
+    recipe = {k: args[k] for k in RECIPE_KEYS if args.get(k) is not None}
+    return {"step": step, "val": float(val), "val_step": last.get("step"), "weights": "raw" if raw else "ema",
+            "vae_tag": vae_tag, "wall_s": float(run.get("elapsed", 0.0)),
+            "shapes": int(run.get("cursor", {}).get("n", 0)), "size": args.get("size"),
+            "cond_dropout": args.get("cond_dropout"), "bf16": bool(args.get("bf16", False)),
+            "pair_tokens": bool(args.get("pair_tokens", False)), "views_per_sample": f"1-{D.MAX_VIEWS}",
+            "recipe": recipe}
+
+
+RECIPE_KEYS = ("batch", "t_sampling", "t_logit_mean", "t_logit_std", "pair_tokens", "half_tokens",
+               "family_repeat")
+"""The run arguments that shape what the weights learned (a resumed sitting keeps them), recorded on export."""
 
 
 if __name__ == "__main__":

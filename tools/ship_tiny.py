@@ -100,12 +100,14 @@ def ship_shape() -> None:
 
 
 def ship_shape_v2(vae_best: Path, dit_best: Path, out: Path = SHAPE_DIR, dtype: torch.dtype | None = None,
-                  rpg_extra: dict | None = None) -> Path:
+                  rpg_extra: dict | None = None, data: Path | None = None) -> Path:
     """The v2 shape model (tools/train_vae_v2.py + tools/train_dit_v2.py best exports) in the official layout.
 
     `out` is the Hunyuan3D-2.1 folder's parent (the shipped rpg-tiny by default; any folder for `--weights`
     when benchmarking before shipping). The config's `rpg` block records the lineage of both networks;
-    `rpg_extra` adds measured pipeline defaults (cpu_dtype, guidance, decode_band).
+    `rpg_extra` adds measured pipeline defaults (cpu_dtype, guidance, decode_band); `data` is the
+    tools/make_world_data.py folder the DiT trained on (its train plan names the families; default: runs/world2,
+    else runs/world).
     """
     from rpg_cli.models.hunyuan.conditioner import MultiViewConditioner
     from rpg_cli.models.hunyuan.dit import ShapeDiT
@@ -124,8 +126,8 @@ def ship_shape_v2(vae_best: Path, dit_best: Path, out: Path = SHAPE_DIR, dtype: 
     cond.load_state_dict(dx["conditioner"])
     size = int(dx["image_size"])
     vm, dm = vx["meta"], dx["meta"]
-    plan = json.loads((C.RUNS / "world" / "train" / "plan.json").read_text()) if (
-        C.RUNS / "world" / "train" / "plan.json").exists() else {}
+    plans = [Path(data) / "train" / "plan.json"] if data else [C.RUNS / w / "train" / "plan.json" for w in ("world2", "world")]
+    plan = next((json.loads(f.read_text()) for f in plans if f.exists()), {})
     rpg = {
         **(rpg_extra or {}),
         "multiview": True, "max_views": 4, "image_size": size,
@@ -143,10 +145,14 @@ def ship_shape_v2(vae_best: Path, dit_best: Path, out: Path = SHAPE_DIR, dtype: 
                     "loss": "L1 to clamp(10 sdf, -1, 1) + 1e-5 KL; full and 1-4-view partial clouds; "
                             "half near-surface, half uniform volume supervision"},
             "dit": {"trainer": "tools/train_dit_v2.py", "size": dm.get("size"), "steps": int(dm["step"]),
-                    "wall_s": round(float(dm["wall_s"]), 1), "shapes": int(dm["shapes"]),
+                    "wall_s": round(float(dm["wall_s"]), 1),
+                    # under --family-repeat an epoch draws some shapes more than once: its rows, not its shapes
+                    ("rows_per_epoch" if (dm.get("recipe") or {}).get("family_repeat") else "shapes"): int(dm["shapes"]),
                     "val_mse": round(float(dm["val"]), 5), "views_per_sample": dm.get("views_per_sample"),
                     "cond_dropout": dm.get("cond_dropout"), "bf16_autocast": bool(dm.get("bf16", True)),
-                    "vae_tag": dm.get("vae_tag")},
+                    "vae_tag": dm.get("vae_tag"),
+                    **({"val_step": dm["val_step"]} if dm.get("val_step") is not None else {}),
+                    **({"recipe": dm["recipe"]} if dm.get("recipe") else {})},
             "renders": "tools/make_world_data.py --views --appearance: bench camera protocol, seeded appearance, "
                        "112 px object crops; DINO inputs by the pipeline's preprocess_image (mask = depth > 0)",
         },
@@ -177,6 +183,8 @@ def _shape_v2_args(argv: list[str]):
     ap.add_argument("vae", type=Path)
     ap.add_argument("dit", type=Path)
     ap.add_argument("out", type=Path, nargs="?", default=SHAPE_DIR)
+    ap.add_argument("--data", type=Path, default=None,
+                    help="the make_world_data.py folder the DiT trained on (default: runs/world2, else runs/world)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help=f"a measured default for the config's rpg block, one of {', '.join(RPG_DEFAULT_KEYS)}")
     args = ap.parse_args(argv)
@@ -250,7 +258,7 @@ if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "all"
     if what == "shape-v2":  # ship_tiny.py shape-v2 VAE_BEST DIT_BEST [OUT] [--set KEY=VALUE ...]
         args = _shape_v2_args(sys.argv[2:])
-        ship_shape_v2(args.vae, args.dit, args.out, rpg_extra=args.rpg_extra)
+        ship_shape_v2(args.vae, args.dit, args.out, rpg_extra=args.rpg_extra, data=args.data)
         sys.exit(0)
     if what in ("shape", "all"):
         ship_shape()
