@@ -490,3 +490,65 @@ def test_an_export_between_validations_records_the_latest_validation_and_the_rec
     assert meta_of(run, 13625, "tag", raw=True)["val"] == 0.185
     never = meta_of({"args": {}, "history": [{"step": 5, "train": 1.0}]}, 5, "tag")
     assert math.isnan(never["val"]) and never["val_step"] is None
+
+
+def _tiny_shipped(folder: Path) -> None:
+    """A seeded multi-view shape model in the official layout, with the TINY_VAE (scale_factor 0.5)."""
+    from rpg_cli.models.hunyuan.conditioner import MultiViewConditioner
+    from rpg_cli.models.hunyuan.dit import ShapeDiT
+    from rpg_cli.models.hunyuan.loader import make_config, save_pretrained
+    from rpg_cli.models.hunyuan.vae import ShapeVAE
+
+    torch.manual_seed(0)
+    vae_params = dict(TINY_VAE, scale_factor=0.5)
+    dit_params = dict(td.dit_params("s", vae_params), hidden_size=32, depth=2, num_heads=2)
+    modules = {"model": ShapeDiT(**dit_params), "vae": ShapeVAE(**vae_params),
+               "conditioner": MultiViewConditioner(td.DINO_V2, multiview=True)}
+    cfg = make_config(dit_params, vae_params, td.DINO_V2, rpg={"multiview": True, "guidance": 1.0,
+                                                                "training": {"vae": {"steps": 7}}},
+                      image_size=td.IMAGE_SIZE)
+    save_pretrained(modules, folder, config=cfg)
+
+
+def test_a_decoder_finetune_keeps_the_latent_space_and_ships_under_the_same_dit(tmp_path):
+    """`train_vae_v2.py --init-from BASE --freeze-encoder` trains the decoder side only (the encoder, pre_kl and
+    scale_factor stay BASE's, also in a resumed sitting without the flags); `ship_tiny.py shape-vae` puts that
+    decoder under BASE's DiT and refuses a VAE whose encoder moved."""
+    from rpg_cli.models.hunyuan.loader import from_pretrained
+
+    base = tmp_path / "base"
+    _tiny_shipped(base)
+    data = tmp_path / "data"
+    _write_geo(data, "train", range(0, 3))
+    _write_geo(data, "val", range(0, 2))
+    run, export = tmp_path / "run", tmp_path / "export"
+    cmd = [sys.executable, str(TOOLS / "train_vae_v2.py"), "--total-steps", "2", "--batch", "2", "--val-every", "1",
+           "--val-shapes", "2", "--threads", "1", "--data", str(data), "--run", str(run), "--export", str(export),
+           "--warmup", "1", "--lr", "1e-2"]
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    subprocess.run(cmd + ["--init-from", str(base), "--freeze-encoder"], check=True, capture_output=True, env=env)
+    subprocess.run(cmd + ["--extend-to", "3"], check=True, capture_output=True, env=env)  # flags kept by the run
+    assert "decoder side" in (export / "train.log").read_text()
+    before = from_pretrained(base)
+    old = before.vae.state_dict()
+    final = torch.load(run / "ckpt.pt", weights_only=False)
+    assert final["run"]["step"] == 3 and final["run"]["args"]["freeze_encoder"]
+    now = {k[len("model."):] if k.startswith("model.") else k: v for k, v in final["model"].items()}
+    assert all(torch.equal(v, now[k]) for k, v in old.items() if k.startswith(("encoder.", "pre_kl.")))
+    assert any(not torch.equal(v, now[k]) for k, v in old.items() if k.startswith("geo_decoder."))
+    best = torch.load(export / "best.pt", weights_only=False)
+    assert best["params"]["scale_factor"] == 0.5 and best["meta"]["freeze_encoder"]
+
+    ship = load_tool("ship_tiny")
+    out = ship.ship_decoder_finetune(export / "best.pt", base, tmp_path / "shipped")
+    after = from_pretrained(out)
+    assert all(torch.equal(v, before.dit.state_dict()[k]) for k, v in after.dit.state_dict().items())
+    assert all(torch.equal(v, best["state_dict"][k]) for k, v in after.vae.state_dict().items())
+    assert after.scale_factor == 0.5 and after.rpg["guidance"] == 1.0
+    assert after.rpg["training"]["vae"]["steps"] == 7
+    assert after.rpg["training"]["vae"]["decoder_finetune"]["steps"] == best["meta"]["step"]
+
+    moved = dict(best, state_dict={k: (v + 1 if k.startswith("pre_kl.") else v) for k, v in best["state_dict"].items()})
+    torch.save(moved, tmp_path / "moved.pt")
+    with pytest.raises(SystemExit, match="encoder"):
+        ship.ship_decoder_finetune(tmp_path / "moved.pt", base, tmp_path / "refused")

@@ -11,6 +11,7 @@ holds the same plus the eval figures written by tools/eval_tiny.py.
 `ship_shape_v2()` writes the v2 pair (tools/train_vae_v2.py and tools/train_dit_v2.py best exports).
 Usage: python tools/ship_tiny.py [shape|vggt|all]
        python tools/ship_tiny.py shape-v2 runs/vae_v2-m/best.pt runs/dit_v2-m/best.pt [OUT] [--set guidance=3 ...]
+       python tools/ship_tiny.py shape-vae runs/vae_v1-dec-world/best.pt [OUT]   (decoder fine-tune, DiT kept)
 """
 
 from __future__ import annotations
@@ -166,6 +167,53 @@ def ship_shape_v2(vae_best: Path, dit_best: Path, out: Path = SHAPE_DIR, dtype: 
     return out
 
 
+ENCODER_PARTS = ("encoder.", "pre_kl.")
+"""The VAE's encoder side: the latent space a DiT was trained on (`train_vae_v2.py --freeze-encoder` keeps it)."""
+
+
+def ship_decoder_finetune(vae_best: Path, base: Path = SHAPE_DIR, out: Path = SHAPE_DIR) -> Path:
+    """A shape model whose VAE decoder was fine-tuned with the encoder frozen (`train_vae_v2.py --init-from BASE
+    --freeze-encoder`): `base`'s DiT, conditioner, encoder and config, the export's decoder, written to `out`.
+
+    Refused (SystemExit) unless the export's encoder side and scale_factor equal `base`'s to the bit: any other
+    VAE would hand the DiT latents from another space. The config's `rpg.training.vae` gains a
+    `decoder_finetune` entry (data, steps, wall time, validation); the other keys and defaults stay.
+    """
+    import yaml
+
+    from rpg_cli.models.hunyuan.loader import from_pretrained, read_config, save_pretrained
+
+    vx = torch.load(vae_best, weights_only=False)
+    base_model = from_pretrained(base)
+    cfg = read_config(Path(base) / "hunyuan3d-dit-v2-1" / "config.yaml")
+    old = base_model.vae.state_dict()
+    new = vx["state_dict"]
+    if set(old) != set(new):
+        raise SystemExit(f"{vae_best}: its VAE has other parameters than {base}'s")
+    moved = [k for k in old if k.startswith(ENCODER_PARTS) and not torch.equal(old[k].float(), new[k].float())]
+    if moved or float(vx["params"]["scale_factor"]) != float(base_model.scale_factor):
+        raise SystemExit(f"{vae_best}: its encoder ({', '.join(moved[:3]) or 'scale_factor'}) differs from {base}'s, "
+                         "so the DiT would see latents from another space (train with --freeze-encoder --init-from)")
+    m = vx["meta"]
+    entry = {"trainer": "tools/train_vae_v2.py --freeze-encoder", "init_from": str(m.get("init_from")),
+             "data": "tools/make_world_data.py (shape world) train split", "shapes": int(m["shapes"]),
+             "steps": int(m["step"]), "wall_s": round(float(m["wall_s"]), 1),
+             "val_l1": {k: round(float(v), 5) for k, v in m["val"].items()},
+             "trained": "post_kl, transformer, geo_decoder"}
+    rpg = dict(cfg.get("rpg") or {})
+    training = dict(rpg.get("training") or {})
+    training["vae"] = {**(training.get("vae") or {}), "decoder_finetune": entry}
+    rpg["training"] = training
+    cfg["rpg"] = rpg
+    base_model.vae.load_state_dict(new)
+    modules = {"model": base_model.dit, "vae": base_model.vae, "conditioner": base_model.conditioner}
+    save_pretrained(modules, out, config=cfg)
+    shipped = from_pretrained(out)
+    assert shipped.vae is not None and yaml.safe_load((Path(out) / "hunyuan3d-dit-v2-1" / "config.yaml").read_text())
+    _merge_training_json(Path(out) / "hunyuan3d-dit-v2-1" / "training.json", "training", training)
+    return Path(out)
+
+
 RPG_DEFAULT_KEYS = ("guidance", "decode_band", "cpu_dtype", "candidates")
 """The measured pipeline defaults `shape-v2 --set` may record in the config's `rpg` block."""
 
@@ -256,6 +304,11 @@ def ship_vggt(export: Path | None = None, out: Path = VGGT_DIR) -> Path:
 
 if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "all"
+    if what == "shape-vae":  # ship_tiny.py shape-vae VAE_BEST [OUT]: a decoder fine-tune onto the shipped model
+        if len(sys.argv) not in (3, 4) or not Path(sys.argv[2]).is_file():
+            raise SystemExit("usage: ship_tiny.py shape-vae VAE_BEST [OUT]  (a train_vae_v2.py --freeze-encoder best.pt)")
+        ship_decoder_finetune(Path(sys.argv[2]), SHAPE_DIR, Path(sys.argv[3]) if len(sys.argv) == 4 else SHAPE_DIR)
+        sys.exit(0)
     if what == "shape-v2":  # ship_tiny.py shape-v2 VAE_BEST DIT_BEST [OUT] [--set KEY=VALUE ...]
         args = _shape_v2_args(sys.argv[2:])
         ship_shape_v2(args.vae, args.dit, args.out, rpg_extra=args.rpg_extra, data=args.data)

@@ -158,6 +158,42 @@ def latent_std(vae: ShapeVAE, data: WorldGeo, pc: int, T_: int, bf16: bool, n: i
     return float(torch.cat(zs).std())
 
 
+DECODER_PARTS = ("post_kl", "transformer", "geo_decoder")
+"""The modules after the latent: what `--freeze-encoder` trains."""
+
+
+def decoder_parameters(vae: ShapeVAE) -> list[torch.nn.Parameter]:
+    """The decoder side's parameters; the encoder side (fourier embedder, encoder, pre_kl) gets requires_grad off."""
+    out = []
+    for name, module in vae.named_children():
+        keep = name in DECODER_PARTS
+        for p in module.parameters():
+            p.requires_grad_(keep)
+            if keep:
+                out.append(p)
+    return out
+
+
+def make_vae(a) -> tuple[ShapeVAE, dict]:
+    """A fresh `--size` VAE (posterior std small from the start), or `--init-from`'s VAE with its own weights."""
+    if a.init_from is not None:
+        from rpg_cli.models.hunyuan.loader import from_pretrained, read_config
+
+        folder = Path(a.init_from)
+        sub = folder / "hunyuan3d-dit-v2-1" if (folder / "hunyuan3d-dit-v2-1").is_dir() else folder
+        params = dict(read_config(sub / "config.yaml")["vae"]["params"])
+        vae = ShapeVAE(**params)
+        vae.load_state_dict(from_pretrained(folder).vae.state_dict())
+        return vae, params
+    params = SIZES[a.size]
+    vae = ShapeVAE(**params)
+    with torch.no_grad():  # a small posterior std from the start, so sampled latents carry the signal
+        e = params["embed_dim"]
+        vae.pre_kl.weight[e:] *= 0.01
+        vae.pre_kl.bias[e:] = a.logvar_bias
+    return vae, params
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", choices=sorted(SIZES), default="m")
@@ -179,6 +215,12 @@ def main() -> None:
     ap.add_argument("--run", type=Path, default=None, help="checkpoint folder (default checkpoints/vae_v2-<size>)")
     ap.add_argument("--export", type=Path, default=None, help="best.pt and train.log folder (default runs/<run name>)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
+                    help="a new run starts from this Hunyuan3D-2.1 folder's VAE (its architecture and weights, e.g. "
+                         "the shipped rpg-tiny v1) instead of a fresh --size one (the run keeps it)")
+    ap.add_argument("--freeze-encoder", action="store_true",
+                    help="train the decoder side only (post_kl, transformer, geo_decoder): the latent space, hence "
+                         "any DiT trained on it and the scale_factor, stays as it was (the run keeps it)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
@@ -187,16 +229,17 @@ def main() -> None:
     log = export_dir / "train.log"
     export_dir.mkdir(parents=True, exist_ok=True)
     a.bf16 = T.use_bf16_autocast(a.fp32, log)
-    params = SIZES[a.size]
-    vae = ShapeVAE(**params)
-    with torch.no_grad():  # a small posterior std from the start, so sampled latents carry the signal
-        e = params["embed_dim"]
-        vae.pre_kl.weight[e:] *= 0.01
-        vae.pre_kl.bias[e:] = a.logvar_bias
-    opt = torch.optim.AdamW(vae.parameters(), lr=a.lr, weight_decay=0.0)
-    np_rng = np.random.default_rng(a.seed)
     ckpt = run / "ckpt.pt"
-    title = f"ShapeVAE v2-{a.size}: L1 to clamp(10 sdf)"
+    if ckpt.exists():  # a resumed run keeps how it started
+        kept = torch.load(ckpt, weights_only=False, map_location="cpu")["run"]["args"]
+        a.init_from = Path(kept["init_from"]) if kept.get("init_from") else None
+        a.freeze_encoder = bool(kept.get("freeze_encoder", False))
+    vae, params = make_vae(a)
+    trained = decoder_parameters(vae) if a.freeze_encoder else list(vae.parameters())
+    opt = torch.optim.AdamW(trained, lr=a.lr, weight_decay=0.0)
+    np_rng = np.random.default_rng(a.seed)
+    title = f"ShapeVAE v2-{a.size}: L1 to clamp(10 sdf)" if a.init_from is None else (
+        f"ShapeVAE from {a.init_from.name}{' (decoder only)' if a.freeze_encoder else ''}: L1 to clamp(10 sdf)")
     if ckpt.exists():
         st = T.load_checkpoint(ckpt, vae, opt, np_rng)
         C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
@@ -204,15 +247,18 @@ def main() -> None:
             C.log(log, f"schedule extended from {st.total} to {a.extend_to} steps")
             st.total = a.extend_to
     else:
-        st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run)})
+        st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
+                                                   "init_from": str(a.init_from) if a.init_from else None})
     data, val = WorldGeo(a.data, "train"), WorldGeo(a.data, "val")
     while len(data) < a.batch:
         time.sleep(20)
         data.refresh()
     cursor = T.Cursor(**st.cursor) if st.cursor else T.Cursor(n=len(data), seed=a.seed)
     n_params = sum(p.numel() for p in vae.parameters())
-    C.log(log, f"size {a.size}: {n_params / 1e6:.2f} M parameters, {len(data)} train / {len(val)} val shapes, "
-               f"bf16 {a.bf16}")
+    what = f"size {a.size}" if a.init_from is None else f"from {a.init_from}"
+    C.log(log, f"{what}: {n_params / 1e6:.2f} M parameters"
+               f"{f' ({sum(p.numel() for p in trained) / 1e6:.2f} M trained: the decoder side)' if a.freeze_encoder else ''}, "
+               f"{len(data)} train / {len(val)} val shapes, bf16 {a.bf16}")
     pc, T_ = params["pc_size"], params["num_latents"]
     stop, timer = T.StopFlag(), T.Timer(a.minutes * 60, st.elapsed)
     ema = None
@@ -238,8 +284,13 @@ def main() -> None:
                 if v["full"] < st.best_val:
                     st.best_val, st.best_step = v["full"], st.step
                     std = latent_std(vae, data, pc, T_, a.bf16)
-                    T.atomic_save({"params": dict(params, scale_factor=1.0 / std), "state_dict": vae.state_dict(),
-                                   "meta": {"step": st.step, "val": v, "latent_std": std, "size": a.size,
+                    # a frozen encoder keeps the latent space, and with it the scale its DiT was trained at
+                    scale = params["scale_factor"] if a.freeze_encoder else 1.0 / std
+                    T.atomic_save({"params": dict(params, scale_factor=scale), "state_dict": vae.state_dict(),
+                                   "meta": {"step": st.step, "val": v, "latent_std": std,
+                                            "size": a.size if a.init_from is None else None,
+                                            "init_from": str(a.init_from) if a.init_from else None,
+                                            "freeze_encoder": a.freeze_encoder,
                                             "shapes": len(data), "wall_s": timer.elapsed(), "bf16": a.bf16}},
                                   export_dir / "best.pt")
             st.history.append(entry)
