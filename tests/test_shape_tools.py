@@ -552,3 +552,10 @@ def test_a_decoder_finetune_keeps_the_latent_space_and_ships_under_the_same_dit(
     torch.save(moved, tmp_path / "moved.pt")
     with pytest.raises(SystemExit, match="encoder"):
         ship.ship_decoder_finetune(tmp_path / "moved.pt", base, tmp_path / "refused")
+
+
+def test_carry_comments_keeps_the_figures_behind_unchanged_defaults():
+    carry = load_tool("ship_tiny").carry_comments
+    old = "rpg:\n  guidance: 1.0  # w = 1 beats 2 and 5\n  candidates: 3  # c3 against c1\n  a: 1\n"
+    new = "rpg:\n  guidance: 1.0\n  candidates: 1\n  a: 1\n  b: 2\n"
+    assert carry(old, new) == "rpg:\n  guidance: 1.0  # w = 1 beats 2 and 5\n  candidates: 1\n  a: 1\n  b: 2\n"

@@ -171,6 +171,18 @@ ENCODER_PARTS = ("encoder.", "pre_kl.")
 """The VAE's encoder side: the latent space a DiT was trained on (`train_vae_v2.py --freeze-encoder` keeps it)."""
 
 
+def carry_comments(old_text: str, new_text: str) -> str:
+    """`new_text` (a YAML dump) with the end-of-line comments of `old_text` put back on the lines that are still the
+    same (`key: value`, compared without the comment): a config's measured defaults keep the figures behind them."""
+    comments = {}
+    for line in old_text.splitlines():
+        body, sep, comment = line.partition("  # ")
+        if sep and body.strip():
+            comments[body.rstrip()] = comment
+    return "".join(f"{line}  # {comments[line]}\n" if line in comments else f"{line}\n"
+                   for line in new_text.splitlines())
+
+
 def ship_decoder_finetune(vae_best: Path, base: Path = SHAPE_DIR, out: Path = SHAPE_DIR) -> Path:
     """A shape model whose VAE decoder was fine-tuned with the encoder frozen (`train_vae_v2.py --init-from BASE
     --freeze-encoder`): `base`'s DiT, conditioner, encoder and config, the export's decoder, written to `out`.
@@ -207,9 +219,12 @@ def ship_decoder_finetune(vae_best: Path, base: Path = SHAPE_DIR, out: Path = SH
     cfg["rpg"] = rpg
     base_model.vae.load_state_dict(new)
     modules = {"model": base_model.dit, "vae": base_model.vae, "conditioner": base_model.conditioner}
+    old_text = (Path(base) / "hunyuan3d-dit-v2-1" / "config.yaml").read_text()
     save_pretrained(modules, out, config=cfg)
+    path = Path(out) / "hunyuan3d-dit-v2-1" / "config.yaml"
+    path.write_text(carry_comments(old_text, path.read_text()))
     shipped = from_pretrained(out)
-    assert shipped.vae is not None and yaml.safe_load((Path(out) / "hunyuan3d-dit-v2-1" / "config.yaml").read_text())
+    assert shipped.vae is not None and yaml.safe_load(path.read_text())["rpg"] == cfg["rpg"]
     _merge_training_json(Path(out) / "hunyuan3d-dit-v2-1" / "training.json", "training", training)
     return Path(out)
 
