@@ -16,7 +16,12 @@ data cursor, RNG states) + curve.json/png; `--minutes` bounds this sitting, SIGT
 The best weights by validation L1 are exported to runs/vae_v2-<size>/best.pt (with scale_factor = 1 / std
 of posterior means over training shapes); tools/ship_tiny.py ships from there.
 
+`--init-from WEIGHTS --freeze-encoder` fine-tunes a shipped VAE's decoder side instead (its encoder, pre_kl and
+scale_factor kept, so the DiT trained on its latents still applies; the run keeps both flags, and a resumed sitting
+reads the architecture from WEIGHTS again); tools/ship_tiny.py shape-vae ships the result under that DiT.
+
 Usage: python tools/train_vae_v2.py --size m --minutes 150 --total-steps 40000
+       python tools/train_vae_v2.py --init-from src/rpg_cli/weights/rpg-tiny --freeze-encoder --run checkpoints/X
 """
 
 from __future__ import annotations
