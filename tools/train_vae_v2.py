@@ -48,6 +48,7 @@ BASE = dict(
     num_encoder_layers=1,
 )
 SIZES: dict[str, dict] = {
+    "xs": dict(BASE, num_latents=128, embed_dim=16, width=64, heads=4, num_decoder_layers=2, pc_size=1024),  # v1's
     "s": dict(BASE, num_latents=256, width=128, heads=4, num_decoder_layers=4, pc_size=4096),
     "m": dict(BASE, num_latents=512, width=256, heads=8, num_decoder_layers=4, pc_size=4096),
     "l": dict(BASE, num_latents=512, width=384, heads=8, num_decoder_layers=6, pc_size=4096),
