@@ -559,3 +559,21 @@ def test_carry_comments_keeps_the_figures_behind_unchanged_defaults():
     old = "rpg:\n  guidance: 1.0  # w = 1 beats 2 and 5\n  candidates: 3  # c3 against c1\n  a: 1\n"
     new = "rpg:\n  guidance: 1.0\n  candidates: 1\n  a: 1\n  b: 2\n"
     assert carry(old, new) == "rpg:\n  guidance: 1.0  # w = 1 beats 2 and 5\n  candidates: 1\n  a: 1\n  b: 2\n"
+
+
+def test_decoder_finetune_tools_refuse_bad_input_in_one_line_with_nothing_written(tmp_path):
+    """A missing --init-from folder, or a file that is not a VAE export for `ship_tiny.py shape-vae`: exit 2, one
+    line on stderr (no traceback), no run, export or shipped folder left behind."""
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    run, export = tmp_path / "run", tmp_path / "export"
+    res = subprocess.run([sys.executable, str(TOOLS / "train_vae_v2.py"), "--init-from", str(tmp_path / "nope"),
+                          "--run", str(run), "--export", str(export)], capture_output=True, text=True, env=env)
+    assert res.returncode == 2 and "--init-from" in res.stderr and "Traceback" not in res.stderr
+    assert not run.exists() and not export.exists()
+    not_vae = tmp_path / "dit.pt"
+    torch.save({"dit": {}, "meta": {}}, not_vae)
+    out = tmp_path / "shipped"
+    res = subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-vae", str(not_vae), str(out)],
+                         capture_output=True, text=True, env=env)
+    assert res.returncode == 2 and "not a tools/train_vae_v2.py export" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not out.exists()

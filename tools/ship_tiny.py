@@ -191,11 +191,11 @@ def ship_decoder_finetune(vae_best: Path, base: Path = SHAPE_DIR, out: Path = SH
     VAE would hand the DiT latents from another space. The config's `rpg.training.vae` gains a
     `decoder_finetune` entry (data, steps, wall time, validation); the other keys and defaults stay.
     """
-    import yaml
-
     from rpg_cli.models.hunyuan.loader import from_pretrained, read_config, save_pretrained
 
     vx = torch.load(vae_best, weights_only=False)
+    if not isinstance(vx, dict) or not {"params", "state_dict", "meta"} <= set(vx):
+        raise SystemExit(f"{vae_best}: not a tools/train_vae_v2.py export (expected params, state_dict and meta)")
     base_model = from_pretrained(base)
     cfg = read_config(Path(base) / "hunyuan3d-dit-v2-1" / "config.yaml")
     old = base_model.vae.state_dict()
@@ -224,7 +224,7 @@ def ship_decoder_finetune(vae_best: Path, base: Path = SHAPE_DIR, out: Path = SH
     path = Path(out) / "hunyuan3d-dit-v2-1" / "config.yaml"
     path.write_text(carry_comments(old_text, path.read_text()))
     shipped = from_pretrained(out)
-    assert shipped.vae is not None and yaml.safe_load(path.read_text())["rpg"] == cfg["rpg"]
+    assert shipped.vae is not None and read_config(path)["rpg"] == cfg["rpg"]
     _merge_training_json(Path(out) / "hunyuan3d-dit-v2-1" / "training.json", "training", training)
     return Path(out)
 
@@ -321,8 +321,14 @@ if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "all"
     if what == "shape-vae":  # ship_tiny.py shape-vae VAE_BEST [OUT]: a decoder fine-tune onto the shipped model
         if len(sys.argv) not in (3, 4) or not Path(sys.argv[2]).is_file():
-            raise SystemExit("usage: ship_tiny.py shape-vae VAE_BEST [OUT]  (a train_vae_v2.py --freeze-encoder best.pt)")
-        ship_decoder_finetune(Path(sys.argv[2]), SHAPE_DIR, Path(sys.argv[3]) if len(sys.argv) == 4 else SHAPE_DIR)
+            print("usage: ship_tiny.py shape-vae VAE_BEST [OUT]  (VAE_BEST: a train_vae_v2.py --freeze-encoder "
+                  "best.pt file)", file=sys.stderr)
+            sys.exit(2)
+        try:
+            ship_decoder_finetune(Path(sys.argv[2]), SHAPE_DIR, Path(sys.argv[3]) if len(sys.argv) == 4 else SHAPE_DIR)
+        except SystemExit as e:  # a refused export: one line, exit 2, nothing written (it is checked before writing)
+            print(f"ship_tiny.py shape-vae: {e}", file=sys.stderr)
+            sys.exit(2)
         sys.exit(0)
     if what == "shape-v2":  # ship_tiny.py shape-v2 VAE_BEST DIT_BEST [OUT] [--set KEY=VALUE ...]
         args = _shape_v2_args(sys.argv[2:])

@@ -228,6 +228,15 @@ def main() -> None:
                     help="train the decoder side only (post_kl, transformer, geo_decoder): the latent space, hence "
                          "any DiT trained on it and the scale_factor, stays as it was (the run keeps it)")
     a = ap.parse_args()
+    if a.init_from is not None:  # checked before any work: a missing or wrong folder is one line, exit 2
+        from rpg_cli.errors import WeightsError
+        from rpg_cli.models.hunyuan.loader import from_pretrained
+
+        try:
+            if from_pretrained(a.init_from).vae is None:
+                raise WeightsError(f"{a.init_from}: the folder has no VAE")
+        except WeightsError as e:
+            ap.error(f"--init-from: {e}")
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     run = a.run or T.CHECKPOINTS / f"vae_v2-{a.size}"
