@@ -577,3 +577,83 @@ def test_decoder_finetune_tools_refuse_bad_input_in_one_line_with_nothing_writte
                          capture_output=True, text=True, env=env)
     assert res.returncode == 2 and "not a tools/train_vae_v2.py export" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and not out.exists()
+
+
+def _vae_export_of(folder: Path, path: Path, decoder_shift: float = 0.0, encoder_shift: float = 0.0) -> None:
+    """`folder`'s VAE as a train_vae_v2.py export, its decoder (and, to make a wrong one, its encoder) moved."""
+    from rpg_cli.models.hunyuan.loader import from_pretrained
+
+    m = from_pretrained(folder)
+    sd = {k: v + (encoder_shift if k.startswith("pre_kl.") else decoder_shift if k.startswith("geo_decoder.") else 0.0)
+          for k, v in m.vae.state_dict().items()}
+    torch.save({"params": dict(TINY_VAE, scale_factor=m.scale_factor), "state_dict": sd,
+                "meta": {"step": 5, "val": {"full": 0.1}, "latent_std": 1.0, "size": None, "init_from": str(folder),
+                         "freeze_encoder": True, "shapes": 3, "wall_s": 1.0, "bf16": False}}, path)
+
+
+def test_a_dit_run_from_a_shipped_model_starts_at_its_weights_in_its_latent_space(tmp_path):
+    """`train_dit_v2.py --init-from FOLDER`: the run has FOLDER's DiT and conditioner sizes (not --size's) and starts
+    at their weights; a resumed sitting without the flag keeps that architecture; the EMA export and ship_tiny carry
+    it. A VAE of another latent space, or a folder given to a run that began elsewhere: one line, exit 2, nothing
+    written."""
+    from rpg_cli.models.hunyuan.loader import from_pretrained
+
+    base = tmp_path / "base"
+    _tiny_shipped(base)
+    vae = tmp_path / "vae_dec.pt"
+    _vae_export_of(base, vae, decoder_shift=0.01)  # a decoder fine-tune: same encoder, so the same latent space
+    data = tmp_path / "data"
+    _write_data(data, "train", range(0, 3))
+    _write_data(data, "val", range(0, 2))
+    run, export = tmp_path / "run", tmp_path / "export"
+    cmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--vae", str(vae), "--batch", "2", "--val-every", "1",
+           "--val-shapes", "2", "--threads", "1", "--data", str(data), "--run", str(run), "--export", str(export),
+           "--warmup", "1", "--latents", str(tmp_path / "lat")]
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    res = subprocess.run(cmd + ["--init-from", str(base), "--total-steps", "1", "--lr", "1e-12"],
+                         capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr
+    before = from_pretrained(base)
+    ck = torch.load(run / "ckpt.pt", weights_only=False)
+    assert ck["run"]["args"]["dit_params"]["hidden_size"] == 32 and ck["run"]["args"]["init_from"] == str(base)
+    start = {**{f"dit.{k}": v for k, v in before.dit.state_dict().items()},
+             **{f"cond.{k}": v for k, v in before.conditioner.state_dict().items()}}
+    assert set(ck["model"]) == set(start)
+    assert max((ck["model"][k] - v).abs().max().item() for k, v in start.items()) < 1e-6  # one step at lr 1e-12
+    res = subprocess.run(cmd + ["--extend-to", "2", "--lr", "1e-3"], capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr  # resumed without the flag: the recorded architecture, not --size m's
+    ck = torch.load(run / "ckpt.pt", weights_only=False)
+    assert ck["run"]["step"] == 2 and any(not torch.equal(ck["model"][k], v) for k, v in start.items())
+    best = torch.load(export / "best.pt", weights_only=False)
+    assert best["dit_params"] == dict(before.config["model"]["params"]) and best["meta"]["init_from"] == str(base)
+    ema_out = tmp_path / "ema.pt"
+    subprocess.run([sys.executable, str(TOOLS / "export_dit_ema.py"), str(run), str(vae), str(ema_out)],
+                   check=True, capture_output=True, env=env)
+    ex = torch.load(ema_out, weights_only=False)
+    assert ex["dit_params"]["hidden_size"] == 32 and ex["dino_config"] == best["dino_config"]
+    shipped = load_tool("ship_tiny").ship_shape_v2(vae, ema_out, tmp_path / "shipped")
+    m = from_pretrained(shipped)
+    assert m.config["model"]["params"]["hidden_size"] == 32 and m.config["model"]["params"]["depth"] == 2
+    assert all(torch.equal(m.dit.state_dict()[k].float(), v.float()) for k, v in ex["dit"].items())
+
+    wrong = tmp_path / "vae_enc.pt"
+    _vae_export_of(base, wrong, encoder_shift=0.01)  # another latent space
+    for extra, says, folder in ((["--vae", str(wrong), "--init-from", str(base)], "encoder", "wrong_space"),
+                                (["--init-from", str(tmp_path / "nope")], "--init-from", "missing")):
+        r2, e2 = tmp_path / folder / "run", tmp_path / folder / "export"
+        res = subprocess.run(cmd[:2] + ["--vae", str(vae), "--data", str(data), "--run", str(r2), "--export", str(e2)]
+                             + extra, capture_output=True, text=True, env=env)
+        assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr, res.stderr
+        assert not (tmp_path / folder).exists()
+    scratch = tmp_path / "scratch_run"
+    res = subprocess.run(cmd[:2] + ["--size", "s", "--vae", str(vae), "--data", str(data), "--run", str(scratch),
+                                    "--export", str(tmp_path / "scratch_export"), "--total-steps", "1",
+                                    "--val-every", "5", "--batch", "2", "--threads", "1", "--latents",
+                                    str(tmp_path / "lat")], capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr
+    log_before = (tmp_path / "scratch_export" / "train.log").read_text()
+    res = subprocess.run(cmd[:2] + ["--vae", str(vae), "--data", str(data), "--run", str(scratch), "--export",
+                                    str(tmp_path / "scratch_export"), "--init-from", str(base)],
+                         capture_output=True, text=True, env=env)
+    assert res.returncode == 2 and "already holds a run" in res.stderr
+    assert (tmp_path / "scratch_export" / "train.log").read_text() == log_before

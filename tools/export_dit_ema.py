@@ -33,9 +33,9 @@ def main() -> None:
             raise SystemExit(f"{run}: the EMA is of step {ema['step']}, the checkpoint of step {step}")
         weights.update({k: v.to(weights[k].dtype) for k, v in ema["shadow"].items()})
     vx = torch.load(vae, weights_only=False)
-    size = ckpt["run"]["args"]["size"]
-    torch.save({"dit_params": D.dit_params(size, vx["params"]),
-                "dino_config": D.DINO_V2, "image_size": D.IMAGE_SIZE,
+    args = ckpt["run"]["args"]  # a run records its architecture (older runs only their size preset)
+    torch.save({"dit_params": args.get("dit_params") or D.dit_params(args["size"], vx["params"]),
+                "dino_config": args.get("dino_config") or D.DINO_V2, "image_size": D.IMAGE_SIZE,
                 "dit": {k[4:]: v for k, v in weights.items() if k.startswith("dit.")},
                 "conditioner": {k[5:]: v for k, v in weights.items() if k.startswith("cond.")},
                 "meta": _meta(ckpt["run"], step, D.vae_tag(vae), raw)}, out)
@@ -57,6 +57,7 @@ def _meta(run: dict, step: int, vae_tag: str, raw: bool = False) -> dict:
             "shapes": int(run.get("cursor", {}).get("n", 0)), "size": args.get("size"),
             "cond_dropout": args.get("cond_dropout"), "bf16": bool(args.get("bf16", False)),
             "pair_tokens": bool(args.get("pair_tokens", False)), "views_per_sample": f"1-{D.MAX_VIEWS}",
+            "init_from": args.get("init_from"),
             "recipe": recipe}
 
 

@@ -24,6 +24,7 @@ import torch
 
 import tiny_common as C
 from rpg_cli.corpus import LEGACY_CATEGORIES
+from train_common import moved_encoder_keys
 
 SHAPE_DIR = C.WEIGHTS
 VGGT_DIR = C.WEIGHTS / "ca-vggt"
@@ -167,10 +168,6 @@ def ship_shape_v2(vae_best: Path, dit_best: Path, out: Path = SHAPE_DIR, dtype: 
     return out
 
 
-ENCODER_PARTS = ("encoder.", "pre_kl.")
-"""The VAE's encoder side: the latent space a DiT was trained on (`train_vae_v2.py --freeze-encoder` keeps it)."""
-
-
 def carry_comments(old_text: str, new_text: str) -> str:
     """`new_text` (a YAML dump) with the end-of-line comments of `old_text` put back on the lines that are still the
     same (`key: value`, compared without the comment): a config's measured defaults keep the figures behind them."""
@@ -202,7 +199,7 @@ def ship_decoder_finetune(vae_best: Path, base: Path = SHAPE_DIR, out: Path = SH
     new = vx["state_dict"]
     if set(old) != set(new):
         raise SystemExit(f"{vae_best}: its VAE has other parameters than {base}'s")
-    moved = [k for k in old if k.startswith(ENCODER_PARTS) and not torch.equal(old[k].float(), new[k].float())]
+    moved = moved_encoder_keys(old, new)
     if moved or float(vx["params"]["scale_factor"]) != float(base_model.scale_factor):
         raise SystemExit(f"{vae_best}: its encoder ({', '.join(moved[:3]) or 'scale_factor'}) differs from {base}'s, "
                          "so the DiT would see latents from another space (train with --freeze-encoder --init-from)")

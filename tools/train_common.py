@@ -132,6 +132,25 @@ def save_run(run: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, stat
     draw_curve(state.history, run / "curve.png", title, keys=keys)
 
 
+ENCODER_PARTS = ("encoder.", "pre_kl.")
+"""A ShapeVAE's encoder side: the latent space a DiT is trained in (`train_vae_v2.py --freeze-encoder` keeps it)."""
+
+
+def moved_encoder_keys(old: dict, new: dict) -> list[str]:
+    """The encoder-side keys (`ENCODER_PARTS`) of VAE state dict `old` that `new` lacks or holds different values
+    for: empty when both VAEs put every cloud at the same latent (a DiT of one serves the other)."""
+    return [k for k in old if k.startswith(ENCODER_PARTS)
+            and (k not in new or old[k].shape != new[k].shape or not torch.equal(old[k].float(), new[k].float()))]
+
+
+def run_args(path: Path) -> dict:
+    """The arguments a run's checkpoint recorded ({} when there is no checkpoint yet): what a trainer must know
+    (its architecture) before it builds the model the checkpoint is loaded into."""
+    if not path.exists():
+        return {}
+    return dict(torch.load(path, weights_only=False, map_location="cpu")["run"].get("args") or {})
+
+
 def load_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer,
                     np_rng: np.random.Generator) -> RunState:
     ck = torch.load(path, weights_only=False, map_location="cpu")

@@ -278,6 +278,44 @@ def joined(views: T.ShardSet, lat: dict) -> np.ndarray:
     return np.asarray([r for r in range(len(views)) if int(views.cat["item"][r]) in lat], np.int64)
 
 
+class StartError(ValueError):
+    """`--init-from` cannot start this run (a folder that is not a usable shape model, or a VAE of another space)."""
+
+
+def shipped_start(folder: Path, vx: dict) -> tuple[dict, dict, dict[str, torch.Tensor]]:
+    """A shipped shape model (official layout, e.g. src/rpg_cli/weights/rpg-tiny) as the start of a new run:
+    -> (its DiT params, its DINO config, a `Pair` state dict of its DiT and conditioner).
+
+    The run fine-tunes that pair in its own latent space, so the `--vae` export `vx` must encode exactly as the
+    folder's VAE does (encoder side and scale_factor equal to the bit; a `train_vae_v2.py --init-from FOLDER
+    --freeze-encoder` export qualifies). Anything else is a StartError naming what differs."""
+    from rpg_cli.errors import RpgError
+    from rpg_cli.models.hunyuan.loader import from_pretrained
+
+    try:
+        m = from_pretrained(folder)
+    except (RpgError, OSError) as e:
+        raise StartError(f"--init-from {folder}: {e}") from None
+    if not m.multiview or m.vae is None:
+        raise StartError(f"--init-from {folder}: a multi-view shape model with its VAE is needed")
+    dino = dict(m.config["conditioner"]["params"]["main_image_encoder"]["kwargs"]["config"])
+    params = dict(m.config["model"]["params"])
+    patches = (IMAGE_SIZE // DINO_V2["patch_size"]) ** 2
+    if (dino.get("image_size"), dino.get("patch_size")) != (IMAGE_SIZE, DINO_V2["patch_size"]) \
+            or params.get("text_len") != MAX_VIEWS * (1 + patches):
+        raise StartError(f"--init-from {folder}: its conditioner reads {dino.get('image_size')} px images in "
+                         f"{dino.get('patch_size')} px patches, context {params.get('text_len')}; this trainer "
+                         f"feeds {IMAGE_SIZE} px, {DINO_V2['patch_size']} px patches, {MAX_VIEWS} views")
+    moved = T.moved_encoder_keys(m.vae.state_dict(), vx["state_dict"])
+    if moved or float(vx["params"]["scale_factor"]) != float(m.scale_factor):
+        raise StartError(f"--vae: its encoder ({', '.join(moved[:3]) or 'scale_factor'}) differs from {folder}'s, so "
+                         "the DiT would train on latents of another space (export one with train_vae_v2.py "
+                         f"--init-from {folder} --freeze-encoder)")
+    state = {f"dit.{k}": v.detach().float().clone() for k, v in m.dit.state_dict().items()}
+    state.update({f"cond.{k}": v.detach().float().clone() for k, v in m.conditioner.state_dict().items()})
+    return params, dino, state
+
+
 class Pair(torch.nn.Module):
     """The DiT and its conditioner as one module, so one optimiser and one checkpoint hold both."""
 
@@ -332,6 +370,9 @@ def main() -> None:
     ap.add_argument("--family-repeat", action="append", default=None, metavar="NAME=K",
                     help="draw the train shapes of a family or family group (e.g. legacy) K times per epoch "
                          "(repeatable; the run keeps its own)")
+    ap.add_argument("--init-from", type=Path, default=None,
+                    help="a new run starts from this shipped shape model's DiT and conditioner (their sizes, not "
+                         "--size's), in its latent space: --vae must share its encoder (`shipped_start`)")
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
     ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
@@ -340,7 +381,28 @@ def main() -> None:
     family_repeat = T.parse_family_repeats(a.family_repeat) if a.family_repeat is not None else None  # before any work
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
-    run = a.run or T.CHECKPOINTS / f"dit_v2-{a.size}"
+    run = a.run or T.CHECKPOINTS / (f"dit_v2-from-{a.init_from.name}" if a.init_from else f"dit_v2-{a.size}")
+    ckpt = run / "ckpt.pt"
+    prev = T.run_args(ckpt)
+    vx, params, dino, start = None, None, DINO_V2, None
+    if not a.prepare_views:  # the architecture is settled before anything is written: bad input is one line, exit 2
+        if a.vae is None or not a.vae.is_file():
+            ap.error(f"--vae {a.vae}: a tools/train_vae_v2.py best.pt is required")
+        vx = torch.load(a.vae, weights_only=False)
+        if a.init_from is not None and ckpt.exists() and prev.get("init_from") != str(a.init_from):
+            ap.error(f"--init-from: {run} already holds a run (from {prev.get('init_from') or 'scratch'}); a run is "
+                     "initialised once, when it begins")
+        if prev.get("dit_params"):  # the architecture the run recorded when it began
+            params, dino = prev["dit_params"], prev["dino_config"]
+        elif a.init_from is not None:
+            try:
+                params, dino, start = shipped_start(a.init_from, vx)
+            except StartError as e:
+                ap.error(str(e))
+        else:
+            params = dit_params(a.size, vx["params"])
+        if a.init_from is not None or prev.get("init_from"):
+            a.size = prev.get("size") or f"{a.init_from.name} (hidden {params['hidden_size']}, depth {params['depth']})"
     export_dir = a.export or C.RUNS / run.name
     export_dir.mkdir(parents=True, exist_ok=True)
     log = export_dir / "train.log"
@@ -349,18 +411,15 @@ def main() -> None:
         views, val_views = WorldViews(a.data, "train", a.max_items), WorldViews(a.data, "val")
         C.log(log, f"DINO inputs cached for {len(views)} train and {len(val_views)} val shapes")
         return
-    if a.vae is None:
-        raise SystemExit("--vae: required (a tools/train_vae_v2.py best.pt)")
-    vx = torch.load(a.vae, weights_only=False)
     vae = ShapeVAE(**vx["params"]).eval()
     vae.load_state_dict(vx["state_dict"])
     scale = float(vx["params"]["scale_factor"])
-    params = dit_params(a.size, vx["params"])
     torch.manual_seed(a.seed)
-    model = Pair(ShapeDiT(**params), MultiViewConditioner(DINO_V2, multiview=True))
+    model = Pair(ShapeDiT(**params), MultiViewConditioner(dino, multiview=True))
+    if start is not None:
+        model.load_state_dict(start)
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.01)
     np_rng = np.random.default_rng(a.seed)
-    ckpt = run / "ckpt.pt"
     if ckpt.exists():
         st = T.load_checkpoint(ckpt, model, opt, np_rng)
         C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
@@ -371,7 +430,11 @@ def main() -> None:
             st.total = a.extend_to
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
-                                                   "vae": str(a.vae), "vae_tag": vae_tag(a.vae)})
+                                                   "vae": str(a.vae), "vae_tag": vae_tag(a.vae),
+                                                   "init_from": str(a.init_from) if a.init_from else None,
+                                                   "dit_params": params, "dino_config": dino})
+        if a.init_from is not None:
+            C.log(log, f"starting from {a.init_from}'s DiT and conditioner")
     views, val_views = WorldViews(a.data, "train", a.max_items), WorldViews(a.data, "val")
     geo, val_geo = GeoSurface(a.data, "train"), GeoSurface(a.data, "val")
     with_views = set(views.cat["item"].tolist()) if len(views) else set()
@@ -472,7 +535,7 @@ def main() -> None:
                 best, which = min((entry[k_raw], model), (entry[k_ema], averaged), key=lambda x: x[0])
                 if best < st.best_val:
                     st.best_val, st.best_step = best, st.step
-                    export(which, params, export_dir / "best.pt", a, vx, st, timer, n_shapes,
+                    export(which, params, dino, export_dir / "best.pt", a, vx, st, timer, n_shapes,
                            weights="ema" if which is averaged else "raw")
                 del averaged
             st.history.append(entry)
@@ -507,14 +570,14 @@ def save(run: Path, model: Pair, opt, st: T.RunState, np_rng, title: str, ema_w:
                + tuple(k + HALF_SUFFIX for k in (VAL_KEYS[1], VAL_KEYS_PAIRED[1])))
 
 
-def export(model: Pair, params: dict, path: Path, a, vx: dict, st: T.RunState, timer: T.Timer, shapes: int,
-           weights: str = "raw") -> None:
-    T.atomic_save({"dit_params": params, "dino_config": DINO_V2, "image_size": IMAGE_SIZE,
+def export(model: Pair, params: dict, dino: dict, path: Path, a, vx: dict, st: T.RunState, timer: T.Timer,
+           shapes: int, weights: str = "raw") -> None:
+    T.atomic_save({"dit_params": params, "dino_config": dino, "image_size": IMAGE_SIZE,
                    "dit": model.dit.state_dict(), "conditioner": model.cond.state_dict(),
                    "meta": {"step": st.step, "val": st.best_val, "size": a.size, "wall_s": timer.elapsed(),
                             "shapes": shapes, "weights": weights, "bf16": a.bf16, "cond_dropout": a.cond_dropout,
                             "views_per_sample": f"1-{MAX_VIEWS}", "vae": str(a.vae), "vae_tag": vae_tag(a.vae),
-                            "vae_meta": vx.get("meta", {})}}, path)
+                            "vae_meta": vx.get("meta", {}), "init_from": st.args.get("init_from")}}, path)
 
 
 if __name__ == "__main__":
