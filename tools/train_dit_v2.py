@@ -22,6 +22,10 @@ Data (tools/make_world_data.py, one plan): `geo_*.npz` for the shapes and `views
   with its targets paired too (`val_paired`, `val_ema_paired`, `val_ema_paired_uncond` in the curve) and
   chooses its best weights by that; a run that turns pairing on starts its best anew (logged).
 
+`--init-from FOLDER` starts a new run from a shipped shape model's DiT and conditioner (their sizes, recorded in the
+run; `--size` is then unused), in that model's latent space: `--vae` must encode as FOLDER's VAE does, e.g. the
+decoder fine-tune `train_vae_v2.py --init-from FOLDER --freeze-encoder` exports (`shipped_start`).
+
 Resumable as the other v2 trainers (tools/train_common.py): `checkpoints/dit_v2-<size>/ckpt.pt` + curve;
 the best weights by validation loss go to runs/dit_v2-<size>/best.pt with the VAE's lineage; tools/ship_tiny.py
 ships the pair.
