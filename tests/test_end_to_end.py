@@ -42,9 +42,11 @@ def test_reconstructions_are_close_to_the_ground_truth(metrics):
     # unclipped, `--no-hull-clip`: car 0.91, chair 0.68, lamp 0.66, vase 0.94, mean 0.80, CD 0.064; before the
     # orbit search ranked its survivors by coherence, solver version 3: mean 0.76, CD 0.076). With
     # `--mask-refine none` (its point map): car 0.87, chair 0.51, lamp 0.67, vase 0.98 (mean 0.76, CD 0.083).
+    # Those were v1's DiT. With the DiT fine-tuned on the shape world (`checkpoints/dit_v1-world`, v1's VAE kept):
+    # car 0.92, chair 0.93, lamp 0.86, vase 0.93 (mean 0.91, CD 0.047; `python tools/bench_e2e.py`), hence the bars.
     # A blob or a mis-wired stage (e.g. guidance 5, cameras in the wrong frame) scores F ≈ 0.3-0.5.
     f = {k: m["fscore"] for k, m in metrics.items()}
     cd = {k: m["chamfer_l1"] for k, m in metrics.items()}
-    assert sum(f.values()) / len(f) >= 0.80, f
-    assert min(f.values()) >= 0.62, f
-    assert sum(cd.values()) / len(cd) < 0.068, cd
+    assert sum(f.values()) / len(f) >= 0.87, f
+    assert min(f.values()) >= 0.80, f
+    assert sum(cd.values()) / len(cd) < 0.054, cd

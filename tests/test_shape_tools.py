@@ -657,3 +657,18 @@ def test_a_dit_run_from_a_shipped_model_starts_at_its_weights_in_its_latent_spac
                          capture_output=True, text=True, env=env)
     assert res.returncode == 2 and "already holds a run" in res.stderr
     assert (tmp_path / "scratch_export" / "train.log").read_text() == log_before
+    # ship_tiny shape-dit: the fine-tuned DiT and conditioner under the base's own VAE and config
+    ship = load_tool("ship_tiny")
+    out = ship.ship_dit_finetune(ema_out, base, tmp_path / "dit_ft")
+    ft = from_pretrained(out)
+    assert all(torch.equal(ft.dit.state_dict()[k].float(), v.float()) for k, v in ex["dit"].items())
+    assert all(torch.equal(v, before.vae.state_dict()[k]) for k, v in ft.vae.state_dict().items())
+    assert ft.rpg["guidance"] == 1.0 and ft.rpg["training"]["vae"]["steps"] == 7
+    assert ft.rpg["training"]["dit"]["finetune"]["steps"] == 2
+    with pytest.raises(SystemExit, match="architecture"):  # a run from scratch: another DiT
+        ship.ship_dit_finetune(tmp_path / "scratch_export" / "best.pt", base, tmp_path / "refused")
+    res = subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-dit", str(vae), str(tmp_path / "r2")],
+                         capture_output=True, text=True, env=env)  # a VAE export is not a DiT export
+    assert res.returncode == 2 and "not a tools/train_dit_v2.py export" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "refused").exists()
+    assert not (tmp_path / "r2").exists()

@@ -38,7 +38,7 @@ def main() -> None:
                 "dino_config": args.get("dino_config") or D.DINO_V2, "image_size": D.IMAGE_SIZE,
                 "dit": {k[4:]: v for k, v in weights.items() if k.startswith("dit.")},
                 "conditioner": {k[5:]: v for k, v in weights.items() if k.startswith("cond.")},
-                "meta": _meta(ckpt["run"], step, D.vae_tag(vae), raw)}, out)
+                "meta": {**_meta(ckpt["run"], step, D.vae_tag(vae), raw), "vae": str(vae)}}, out)
     print(f"{out}: {'raw' if raw else 'EMA'} weights at step {step}")
 
 

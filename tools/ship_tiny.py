@@ -12,6 +12,7 @@ holds the same plus the eval figures written by tools/eval_tiny.py.
 Usage: python tools/ship_tiny.py [shape|vggt|all]
        python tools/ship_tiny.py shape-v2 runs/vae_v2-m/best.pt runs/dit_v2-m/best.pt [OUT] [--set guidance=3 ...]
        python tools/ship_tiny.py shape-vae runs/vae_v1-dec-world/best.pt [OUT]   (decoder fine-tune, DiT kept)
+       python tools/ship_tiny.py shape-dit runs/dit_v1-world/ema_final.pt [OUT]  (DiT fine-tune, VAE kept)
 """
 
 from __future__ import annotations
@@ -226,6 +227,65 @@ def ship_decoder_finetune(vae_best: Path, base: Path = SHAPE_DIR, out: Path = SH
     return Path(out)
 
 
+def ship_dit_finetune(dit_best: Path, base: Path = SHAPE_DIR, out: Path = SHAPE_DIR, data: Path | None = None) -> Path:
+    """A DiT and conditioner fine-tuned from `base` (`train_dit_v2.py --init-from BASE`, a best.pt or an
+    export_dit_ema.py file) under `base`'s VAE and config, written to `out`.
+
+    Refused (SystemExit) unless the export has `base`'s DiT and DINO architecture and the VAE it trained on (the
+    file its meta names) encodes as `base`'s does: the latents it learned are then the ones `base`'s VAE decodes.
+    The config's `rpg.training.dit` gains a `finetune` entry (data, families, steps, wall time, validation,
+    recipe); the other keys, defaults and their comments stay."""
+    from rpg_cli.models.hunyuan.loader import from_pretrained, read_config, save_pretrained
+
+    dx = torch.load(dit_best, weights_only=False)
+    if not isinstance(dx, dict) or not {"dit_params", "dino_config", "dit", "conditioner", "meta"} <= set(dx):
+        raise SystemExit(f"{dit_best}: not a tools/train_dit_v2.py export (expected dit_params, dino_config, dit, "
+                         "conditioner and meta)")
+    cfg_path = Path(base) / "hunyuan3d-dit-v2-1" / "config.yaml"
+    cfg = read_config(cfg_path)
+    base_model = from_pretrained(base)
+    dino = cfg["conditioner"]["params"]["main_image_encoder"]["kwargs"]["config"]
+    if dict(dx["dit_params"]) != dict(cfg["model"]["params"]) or dict(dx["dino_config"]) != dict(dino):
+        raise SystemExit(f"{dit_best}: its DiT or conditioner has another architecture than {base}'s "
+                         "(train with train_dit_v2.py --init-from)")
+    m = dx["meta"]
+    vae_file = Path(m.get("vae") or "")
+    if not vae_file.is_file():
+        raise SystemExit(f"{dit_best}: the VAE it trained on ({m.get('vae')}) is not there to check its latent space")
+    vx = torch.load(vae_file, weights_only=False)
+    moved = moved_encoder_keys(base_model.vae.state_dict(), vx["state_dict"])
+    if moved or float(vx["params"]["scale_factor"]) != float(base_model.scale_factor):
+        raise SystemExit(f"{dit_best}: its VAE {vae_file} encodes unlike {base}'s ({', '.join(moved[:3]) or 'scale_factor'})")
+    recipe = m.get("recipe") or {}
+    plans = [Path(data) / "train" / "plan.json"] if data else [C.RUNS / w / "train" / "plan.json" for w in ("world2", "world")]
+    plan = next((json.loads(f.read_text()) for f in plans if f.exists()), {})
+    entry = {"trainer": "tools/train_dit_v2.py --init-from", "init_from": str(m.get("init_from")),
+             "data": "tools/make_world_data.py (shape world) train split, --views --appearance renders",
+             "families": plan.get("families"),
+             ("rows_per_epoch" if recipe.get("family_repeat") else "shapes"): int(m["shapes"]),
+             "steps": int(m["step"]), "wall_s": round(float(m["wall_s"]), 1), "weights": m.get("weights"),
+             "val_mse": round(float(m["val"]), 5), "views_per_sample": m.get("views_per_sample"),
+             "cond_dropout": m.get("cond_dropout"), "latents_from": f"{vae_file.name} ({m.get('vae_tag')}; encoder "
+                                                                  f"equal to the shipped VAE's)",
+             **({"recipe": recipe} if recipe else {})}
+    rpg = dict(cfg.get("rpg") or {})
+    training = dict(rpg.get("training") or {})
+    training["dit"] = {**(training.get("dit") or {}), "finetune": entry}
+    rpg["training"] = training
+    cfg["rpg"] = rpg
+    base_model.dit.load_state_dict(dx["dit"])
+    base_model.conditioner.load_state_dict(dx["conditioner"])
+    modules = {"model": base_model.dit, "vae": base_model.vae, "conditioner": base_model.conditioner}
+    old_text = cfg_path.read_text()
+    save_pretrained(modules, out, config=cfg)
+    path = Path(out) / "hunyuan3d-dit-v2-1" / "config.yaml"
+    path.write_text(carry_comments(old_text, path.read_text()))
+    shipped = from_pretrained(out)
+    assert shipped.vae is not None and read_config(path)["rpg"]["training"]["dit"]["finetune"]["steps"] == entry["steps"]
+    _merge_training_json(path.parent / "training.json", "training", training)
+    return Path(out)
+
+
 RPG_DEFAULT_KEYS = ("guidance", "decode_band", "cpu_dtype", "candidates")
 """The measured pipeline defaults `shape-v2 --set` may record in the config's `rpg` block."""
 
@@ -325,6 +385,17 @@ if __name__ == "__main__":
             ship_decoder_finetune(Path(sys.argv[2]), SHAPE_DIR, Path(sys.argv[3]) if len(sys.argv) == 4 else SHAPE_DIR)
         except SystemExit as e:  # a refused export: one line, exit 2, nothing written (it is checked before writing)
             print(f"ship_tiny.py shape-vae: {e}", file=sys.stderr)
+            sys.exit(2)
+        sys.exit(0)
+    if what == "shape-dit":  # ship_tiny.py shape-dit DIT_BEST [OUT]: a DiT fine-tune under the shipped VAE
+        if len(sys.argv) not in (3, 4) or not Path(sys.argv[2]).is_file():
+            print("usage: ship_tiny.py shape-dit DIT_BEST [OUT]  (DIT_BEST: a train_dit_v2.py --init-from best.pt or "
+                  "export_dit_ema.py file)", file=sys.stderr)
+            sys.exit(2)
+        try:
+            ship_dit_finetune(Path(sys.argv[2]), SHAPE_DIR, Path(sys.argv[3]) if len(sys.argv) == 4 else SHAPE_DIR)
+        except SystemExit as e:  # a refused export: one line, exit 2, nothing written (it is checked before writing)
+            print(f"ship_tiny.py shape-dit: {e}", file=sys.stderr)
             sys.exit(2)
         sys.exit(0)
     if what == "shape-v2":  # ship_tiny.py shape-v2 VAE_BEST DIT_BEST [OUT] [--set KEY=VALUE ...]

@@ -95,7 +95,21 @@ rpg:
     val_split: val
     test_split_never_trained: test
     category_rule: LEGACY_CATEGORIES[seed % len(LEGACY_CATEGORIES)]
-    categories: [chair, stool, table, bench, shelf, mug, bowl, vase, bottle, lamp, rocket, car, airplane, sofa]
+    categories:
+    - chair
+    - stool
+    - table
+    - bench
+    - shelf
+    - mug
+    - bowl
+    - vase
+    - bottle
+    - lamp
+    - rocket
+    - car
+    - airplane
+    - sofa
     vae:
       steps: 9007
       decoder_only_finetune_steps: 5289
@@ -112,6 +126,84 @@ rpg:
       shapes: 240
       views_per_sample: 1-4
       cond_dropout: 0.1
+      finetune:
+        trainer: tools/train_dit_v2.py --init-from
+        init_from: src/rpg_cli/weights/rpg-tiny
+        data: tools/make_world_data.py (shape world) train split, --views --appearance
+          renders
+        families:
+        - chair
+        - stool
+        - table
+        - bench
+        - shelf
+        - mug
+        - bowl
+        - vase
+        - bottle
+        - lamp
+        - rocket
+        - car
+        - airplane
+        - sofa
+        - box
+        - ellipsoid
+        - cylinder
+        - cone
+        - capsule
+        - torus
+        - prism
+        - wedge
+        - plate
+        - folded_plate
+        - curved_plate
+        - dome
+        - framed_panel
+        - perforated_sheet
+        - pole
+        - wireframe
+        - tripod
+        - lattice
+        - revolved
+        - spring
+        - knot
+        - pipe
+        - letters
+        - gear
+        - logo
+        - outline
+        - fish
+        - whale
+        - quadruped
+        - bird
+        - insect
+        - snake
+        - figure
+        - plush
+        - plant
+        - tree
+        - fruit
+        - mushroom
+        - assembly_union
+        - assembly_mixed
+        - glass_shell
+        rows_per_epoch: 1892
+        steps: 10000
+        wall_s: 5060.5
+        weights: ema
+        val_mse: 0.54253
+        views_per_sample: 1-4
+        cond_dropout: 0.1
+        latents_from: best.pt (1af33fbb5620; encoder equal to the shipped VAE's)
+        recipe:
+          batch: 16
+          t_sampling: uniform
+          t_logit_mean: 0.0
+          t_logit_std: 1.0
+          pair_tokens: false
+          half_tokens: 0.0
+          family_repeat:
+            legacy: 2
     renders: 'tools/make_tiny_data.py views: 6 per shape, directions uniform on the
       sphere, look-at the origin, focal chosen so the object spans 85 % of the 112
       px image about the centre (principal point centred), z-buffer splatting of 80k
