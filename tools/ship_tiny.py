@@ -376,26 +376,18 @@ def ship_vggt(export: Path | None = None, out: Path = VGGT_DIR) -> Path:
 
 if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "all"
-    if what == "shape-vae":  # ship_tiny.py shape-vae VAE_BEST [OUT]: a decoder fine-tune onto the shipped model
+    finetunes = {"shape-vae": (ship_decoder_finetune, "VAE_BEST", "a train_vae_v2.py --freeze-encoder best.pt file"),
+                 "shape-dit": (ship_dit_finetune, "DIT_BEST", "a train_dit_v2.py --init-from best.pt or "
+                                                               "export_dit_ema.py file")}
+    if what in finetunes:  # ship_tiny.py shape-vae|shape-dit EXPORT [OUT]: one network fine-tuned, the rest shipped
+        ship_one, arg, what_file = finetunes[what]
         if len(sys.argv) not in (3, 4) or not Path(sys.argv[2]).is_file():
-            print("usage: ship_tiny.py shape-vae VAE_BEST [OUT]  (VAE_BEST: a train_vae_v2.py --freeze-encoder "
-                  "best.pt file)", file=sys.stderr)
+            print(f"usage: ship_tiny.py {what} {arg} [OUT]  ({arg}: {what_file})", file=sys.stderr)
             sys.exit(2)
         try:
-            ship_decoder_finetune(Path(sys.argv[2]), SHAPE_DIR, Path(sys.argv[3]) if len(sys.argv) == 4 else SHAPE_DIR)
+            ship_one(Path(sys.argv[2]), SHAPE_DIR, Path(sys.argv[3]) if len(sys.argv) == 4 else SHAPE_DIR)
         except SystemExit as e:  # a refused export: one line, exit 2, nothing written (it is checked before writing)
-            print(f"ship_tiny.py shape-vae: {e}", file=sys.stderr)
-            sys.exit(2)
-        sys.exit(0)
-    if what == "shape-dit":  # ship_tiny.py shape-dit DIT_BEST [OUT]: a DiT fine-tune under the shipped VAE
-        if len(sys.argv) not in (3, 4) or not Path(sys.argv[2]).is_file():
-            print("usage: ship_tiny.py shape-dit DIT_BEST [OUT]  (DIT_BEST: a train_dit_v2.py --init-from best.pt or "
-                  "export_dit_ema.py file)", file=sys.stderr)
-            sys.exit(2)
-        try:
-            ship_dit_finetune(Path(sys.argv[2]), SHAPE_DIR, Path(sys.argv[3]) if len(sys.argv) == 4 else SHAPE_DIR)
-        except SystemExit as e:  # a refused export: one line, exit 2, nothing written (it is checked before writing)
-            print(f"ship_tiny.py shape-dit: {e}", file=sys.stderr)
+            print(f"ship_tiny.py {what}: {e}", file=sys.stderr)
             sys.exit(2)
         sys.exit(0)
     if what == "shape-v2":  # ship_tiny.py shape-v2 VAE_BEST DIT_BEST [OUT] [--set KEY=VALUE ...]
