@@ -81,8 +81,8 @@ image_processor:
     border_ratio: 0.15
 rpg:
   cpu_dtype: bf16  # --dtype auto on a native-bf16 CPU (tools/bench_dtype.py: same CD/F as fp32, decoding 1.35x faster)
-  guidance: 1.0  # recommended CFG scale for rpg-tiny (tools/bench_guidance.py: w = 1 beats 2 and 5)
-  candidates: 3  # samples chosen among by their silhouettes (rpg bench --candidates 3 against 1: examples interp CD 0.051 -> 0.049, real 0.156 -> 0.139, 25 test renders 0.084 -> 0.082)
+  guidance: 1.0  # recommended CFG scale for rpg-tiny (the world fine-tune, rpg bench examples: w = 1 interp 0.045 / 0.91 and random 0.050 / 0.87 against w = 2 0.049 / 0.89 and 0.058 / 0.82; v1, tools/bench_guidance.py: w = 1 beats 2 and 5)
+  candidates: 3  # samples chosen among by their silhouettes (the world fine-tune, rpg bench examples --candidates 3 against 1: interp CD 0.048 -> 0.045, random 0.052 -> 0.050; v1: examples interp 0.051 -> 0.049, real 0.156 -> 0.139, 25 test renders 0.084 -> 0.082)
   decode_band: null  # hierarchical decoding refines where the sign changes (tools/bench_vae.py --band none: half the queries of band 0.5, |dCD| < 1e-3)
   multiview: true
   max_views: 4
