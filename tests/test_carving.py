@@ -104,39 +104,78 @@ def test_hull_sdf_shape_checks():
     assert np.isfinite(visual_hull_sdf(torch.zeros(5, 3), sd, w2c, K).numpy()).all()
 
 
-def test_extract_clips_a_field_to_a_hull_and_measures_what_it_keeps():
-    """The extract stage's helpers on analytic fields: min(sdf, slope · hull), and the kept fraction that
-    decides whether the clip applies (a half-space through a ball's centre keeps half of it)."""
-    from rpg_cli.stages.extract import hull_clipped, hull_kept_fraction
+def _box(half):
+    h = torch.tensor(half, dtype=torch.float64)
+    return lambda X: (h.to(X.dtype) - X.abs()).amin(dim=-1)
 
-    def ball(X):
-        return 0.6 - X.norm(dim=-1)
+
+def _masks_of(sdf_fn, w2c, K, size=96):
+    """Silhouettes `[V, size, size]` of the solid `sdf_fn`, meshed at 64³ and rasterised through the cameras."""
+    from rpg_cli.mesh.marching import extract_mesh
+    from rpg_cli.mesh.volume import decode_dense
+    from rpg_cli.render.raster import rasterize
+
+    v, f = extract_mesh(decode_dense(sdf_fn, 64, bounds=1.01).grid, bounds=1.01)
+    return torch.stack([torch.isfinite(rasterize(v.float(), f, K[i].float(), w2c[i].float(), size, size)[0])
+                        for i in range(len(w2c))])
+
+
+def test_extract_clips_a_field_to_a_hull_and_measures_what_it_keeps():
+    """The extract stage's helpers: min(sdf, slope · hull), and `hull_fit`'s kept fraction (whether the clip
+    applies) and silhouette IoU of the clipped solid, on a sphere's exact masks: a smaller ball lies wholly
+    inside its hull and covers (0.6 / 0.8)² of each silhouette; a larger one spills over, and clipped to the hull
+    is the hull itself, whose silhouettes are the masks."""
+    from rpg_cli.stages.extract import hull_clipped, hull_field, hull_fit
+
+    def ball(r):
+        return lambda X: r - X.norm(dim=-1)
 
     def left(X):  # the half-space x < 0
         return -X[..., 0]
 
     X = torch.tensor([[-0.3, 0.0, 0.0], [0.3, 0.0, 0.0], [-0.9, 0.0, 0.0]])
-    got = hull_clipped(ball, left, slope=20.0)(X)
+    got = hull_clipped(ball(0.6), left, slope=20.0)(X)
     assert torch.allclose(got, torch.tensor([0.3, -6.0, -0.3]))
-    assert hull_kept_fraction(ball, left, 32, 1.01, 8000) == pytest.approx(0.5, abs=0.05)
-    assert hull_kept_fraction(ball, lambda X: torch.ones(X.shape[:-1]), 32, 1.01, 8000) == 1.0
-    assert hull_kept_fraction(lambda X: -torch.ones(X.shape[:-1]), left, 32, 1.01, 8000) == 1.0  # no inside
+
+    views = _sphere_views(radius=0.8)
+    hull = hull_field(*views, margin_px=0.0)
+    small = hull_fit(ball(0.6), hull, views, 32, 1.01, 8000)
+    assert small["kept"] == [1.0] * 4
+    assert small["iou"] == pytest.approx([(0.6 / 0.8) ** 2] * 4, abs=0.08)
+    large = hull_fit(ball(0.95), hull, views, 32, 1.01, 8000)
+    assert large["kept"] == pytest.approx([(0.8 / 0.95) ** 3] * 4, abs=0.1) and max(large["kept"]) < 0.8
+    assert min(large["iou"]) > 0.85
+    nothing = hull_fit(lambda X: -torch.ones(X.shape[:-1]), hull, views, 32, 1.01, 8000)
+    assert nothing == {"kept": [1.0] * 4, "iou": [0.0] * 4}  # no inside: nothing to clip, nothing seen
+
+
+def test_quarter_turn_index_samples_the_turned_solid_on_the_same_grid():
+    """Permuting the decoded grid (`quarter_turn_index`) gives what decoding the turned solid (`turned`) gives."""
+    from rpg_cli.mesh.volume import decode_dense
+    from rpg_cli.stages.extract import quarter_turn_index, turned
+
+    def lopsided(X):  # no symmetry under any quarter turn about +Y
+        return 0.5 - (X - torch.tensor([0.3, 0.1, -0.2], dtype=X.dtype)).norm(dim=-1) + 0.2 * X[..., 0] * X[..., 2]
+
+    grid = decode_dense(lopsided, 16, bounds=1.01).grid.reshape(-1)
+    for k in range(4):
+        direct = decode_dense(turned(lopsided, k), 16, bounds=1.01).grid.reshape(-1)
+        assert torch.allclose(grid[quarter_turn_index(16, 1.01, k)], direct, atol=1e-5), k
+    assert not torch.allclose(grid[quarter_turn_index(16, 1.01, 1)], grid)
 
 
 def test_a_solid_turned_a_quarter_against_the_hull_is_turned_back_before_the_clip():
-    """The canonical frame holds up to quarter turns about +Y: a bar along Z clipped to a hull along X would be
-    cut to their intersection; the turn that fits it (90° or 270°, a bar is symmetric) keeps it whole."""
-    from rpg_cli.stages.extract import best_quarter_turn, hull_kept_fractions, quarter_turn, turned
+    """The canonical frame holds up to quarter turns about +Y: a bar along Z clipped to the hull of a bar along X
+    would be cut to their intersection; the turn that fits it (90° or 270°, a bar is symmetric) keeps it whole."""
+    from rpg_cli.stages.extract import HULL_TURN_MIN_GAIN, best_quarter_turn, hull_field, hull_fit, quarter_turn, turned
 
-    def box(half):
-        h = torch.tensor(half, dtype=torch.float64)
-        return lambda X: (h.to(X.dtype) - X.abs()).amin(dim=-1)
-
-    bar_z = box([0.2, 0.2, 0.8])
-    hull_x = box([0.9, 0.3, 0.3])
-    kept = hull_kept_fractions(bar_z, hull_x, 32, 1.01, 8000)
-    assert kept[0] < 0.5 and kept[1] == pytest.approx(1.0) and kept[3] == pytest.approx(1.0)
-    k = best_quarter_turn(kept, 0.1)
+    bar_z = _box([0.2, 0.2, 0.8])
+    _, w2c, K = _sphere_views()
+    views = (_masks_of(_box([0.8, 0.2, 0.2]), w2c, K), w2c, K)
+    fit = hull_fit(bar_z, hull_field(*views), views, 32, 1.01, 8000)
+    assert fit["kept"][0] < 0.5 and fit["kept"][1] == pytest.approx(1.0) and fit["kept"][3] == pytest.approx(1.0)
+    assert fit["iou"][0] < 0.5 < 0.85 < min(fit["iou"][1], fit["iou"][3])
+    k = best_quarter_turn(fit["iou"], HULL_TURN_MIN_GAIN)
     assert k == 1  # the first of the equal best
     X = torch.tensor([[0.7, 0.0, 0.0], [0.0, 0.0, 0.7]], dtype=torch.float64)
     assert (turned(bar_z, k)(X) > 0).tolist() == [True, False]  # now along X
@@ -144,9 +183,32 @@ def test_a_solid_turned_a_quarter_against_the_hull_is_turned_back_before_the_cli
     assert torch.allclose(quarter_turn(1) @ torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64),
                           torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
     # a solid that fits as generated is never turned, nor for a gain under the threshold
-    assert best_quarter_turn(hull_kept_fractions(hull_x, hull_x, 32, 1.01, 8000), 0.1) == 0
-    assert best_quarter_turn([0.50, 0.55, 0.5, 0.5], 0.1) == 0
-    assert best_quarter_turn([0.50, 0.55, 0.7, 0.5], 0.1) == 2
+    bar_x = _box([0.8, 0.2, 0.2])
+    assert best_quarter_turn(hull_fit(bar_x, hull_field(*views), views, 32, 1.01, 8000)["iou"], HULL_TURN_MIN_GAIN) == 0
+    assert best_quarter_turn([0.50, 0.51, 0.5, 0.5], 0.02) == 0
+    assert best_quarter_turn([0.50, 0.51, 0.7, 0.5], 0.02) == 2
+
+
+def test_one_view_keeps_the_turn_that_fills_its_silhouette_not_the_one_that_fits_inside_it():
+    """One photo's hull is its silhouette drawn out in depth. A solid generated too large (wide along X,
+    as the view sees the object) fits inside it better turned edge-on (the kept fraction rises), but then the clip
+    keeps a sliver of what the view saw; the silhouette IoU keeps it as generated."""
+    from rpg_cli.stages.extract import HULL_TURN_MIN_GAIN, best_quarter_turn, fitted_to_hull, hull_field, hull_fit
+
+    f = 48 / math.tan(math.radians(20.0))
+    K = torch.tensor([[[f, 0.0, 48.0], [0.0, f, 48.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+    w2c = torch.tensor([[[1.0, 0, 0, 0], [0, -1.0, 0, 0], [0, 0, -1.0, 3.0], [0, 0, 0, 1.0]]], dtype=torch.float64)
+    views = (_masks_of(_box([0.65, 0.7, 0.3]), w2c, K), w2c, K)  # seen from +Z: X across the image
+    fit = hull_fit(_box([0.95, 0.7, 0.25]), hull_field(*views), views, 32, 1.01, 8000)
+    assert fit["kept"][1] > fit["kept"][0] + 0.1  # inside-the-hull would turn it edge-on
+    assert fit["iou"][0] > 0.9 and fit["iou"][0] > fit["iou"][1] + 0.2
+    assert best_quarter_turn(fit["iou"], HULL_TURN_MIN_GAIN) == 0
+    params = {"octree_resolution": 256, "bounds": 1.01,
+              "hull_clip": {"margin_px": 1.0, "slope": 20.0, "keep_min": 0.25, "check_resolution": 32,
+                            "turn_min_gain": HULL_TURN_MIN_GAIN, "turn_score": "mean_silhouette_iou"}}
+    _, clip, queries, score = fitted_to_hull(_box([0.95, 0.7, 0.25]), hull_field(*views), params, 8000, views)
+    assert clip["hull_turn_deg"] == 0 and clip["hull_clipped"] is True and queries == 33 ** 3
+    assert score == pytest.approx(fit["iou"][0]) and clip["hull_kept"] == pytest.approx(fit["kept"][0], abs=1e-4)
 
 
 def test_silhouette_scores_are_each_views_iou_of_the_mesh_and_the_mask():

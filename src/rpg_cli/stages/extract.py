@@ -6,8 +6,9 @@ masks' visual hull, min(SDF, `HULL_SLOPE` · hull(X)) (`geometry.carving`): the 
 silhouette's cone, so whatever the shape model's prior puts outside a cone (a wider seat, a limb the views do
 not show) is cut away, and a solid inside every cone is unchanged. The clipped field is what the
 hierarchical decoding refines, so the cut is as fine as the grid. The canonical frame is fixed only up to
-quarter turns about +Y, so the solid is first turned by the quarter turn that fits it to the hull
-(`best_quarter_turn`), which also puts it in the frame of the cameras the colour stage projects with.
+quarter turns about +Y, so the solid is first turned by the quarter turn whose clipped solid agrees best with
+the masks (`hull_fit`: mean silhouette IoU; `best_quarter_turn`), which also puts it in the frame of the cameras
+the colour stage projects with.
 
 With `--candidates N`, `denoise` hands over N samples; each is meshed coarsely as it would be meshed (turned
 and clipped), seen through the run's cameras, and the one with the best mean silhouette IoU against the input
@@ -41,11 +42,17 @@ HULL_KEEP_MIN = 0.25
 object apart (a solid from random noise may spill over the silhouettes by half: the shipped lamp keeps 44 %)."""
 HULL_CHECK_RESOLUTION = 32
 """The grid on which `HULL_KEEP_MIN` is checked (33³ decoder queries)."""
-HULL_TURN_MIN_GAIN = 0.1
-"""The solid is turned by a quarter turn about +Y before it is clipped when that keeps at least this much more
-of it inside the hull (`best_quarter_turn`): the canonical frame is fixed up to quarter turns about +Y
-(method.md §4), and the shape model may put a long object's length along Z where the views' cameras, squared to
-the hull's axes, have it along X; clipped unturned, the two would cut each other to their intersection."""
+HULL_TURN_MIN_GAIN = 0.02
+"""The solid is turned by a quarter turn about +Y before it is clipped when the turned, clipped solid's mean
+silhouette IoU against the masks is at least this much higher than unturned (`hull_fit`, `best_quarter_turn`):
+the canonical frame is fixed up to quarter turns about +Y (method.md §4), and the shape model may put a long
+object's length along Z where the views' cameras, squared to the hull's axes, have it along X; clipped
+unturned, the two would cut each other to their intersection. The score is the silhouettes' agreement, not the
+fraction of the solid inside the hull: a turn that makes the solid thinner than the masks always fits inside
+(one photo's hull is its silhouette drawn out in depth, which a seahorse turned edge-on fits), but then the
+clip keeps a sliver of what the view saw."""
+HULL_TURN_SCORE = "mean_silhouette_iou"
+"""What `best_quarter_turn` maximises (recorded in the stage's parameters, so a change re-extracts)."""
 CAMERAS_FROM_MASKS = ("hull", "cameras", "carve")
 """`--mask-refine` modes whose cameras are solved or refined to agree with the masks."""
 
@@ -72,7 +79,8 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
         "band": shape_config(ctx).decode_band,
         "hierarchical": p.hierarchical,
         "hull_clip": ({"margin_px": HULL_MARGIN_PX, "slope": HULL_SLOPE, "keep_min": HULL_KEEP_MIN,
-                       "check_resolution": HULL_CHECK_RESOLUTION, "turn_min_gain": HULL_TURN_MIN_GAIN}
+                       "check_resolution": HULL_CHECK_RESOLUTION, "turn_min_gain": HULL_TURN_MIN_GAIN,
+                       "turn_score": HULL_TURN_SCORE}
                       if clips_to_hull(p) else False),
         "bounds": 1.01,
         "level": 0.0,
@@ -120,6 +128,50 @@ def quarter_turn(k: int) -> torch.Tensor:
     return turn_about_y(k * math.pi / 2).round()
 
 
+def quarter_turn_index(resolution: int, bounds: float, k: int) -> torch.Tensor:
+    """`[(R+1)^3]` flat `ij` indices into the grid of `grid_points(resolution, bounds)`: entry i is the grid point
+    R_kᵀ·X_i, where R_k = `quarter_turn(k)`, so that `grid.reshape(-1)[index]` samples the solid turned by k·90°
+    (`turned`) at every grid point without decoding it again. The grid is symmetric about the origin, so a quarter
+    turn about +Y permutes its points."""
+    n = int(resolution) + 1
+    i, j, l = torch.meshgrid(*(torch.arange(n),) * 3, indexing="ij")
+    c = torch.stack((i, j, l), dim=-1).reshape(-1, 3).double() - (n - 1) / 2  # centred index = position / cell
+    src = (c @ quarter_turn(k)).round().long() + (n - 1) // 2  # row vectors: X R = R_kᵀ X
+    return (src[:, 0] * n + src[:, 1]) * n + src[:, 2]
+
+
+def hull_fit(sdf_fn, hull, views, resolution: int, bounds: float, batch_size: int, slope: float = HULL_SLOPE
+             ) -> dict[str, list[float]]:
+    """How the solid `sdf_fn` fits the visual hull `hull` (`hull_field` of `views` = (masks, w2c, K)) under each
+    quarter turn about +Y, k = 0..3, decoded once on a `resolution` grid over ±`bounds` (the turns permute it,
+    `quarter_turn_index`):
+    - `kept[k]`: the fraction of the turned solid's grid points (sdf > 0) inside the hull (1.0 when the field
+      has no inside there), which decides whether the clip applies (`HULL_KEEP_MIN`);
+    - `iou[k]`: the turned solid clipped to the hull (min(sdf, slope · hull)), meshed on that grid and seen
+      through the views: the mean silhouette IoU against the masks (`silhouette_scores`; 0 without a surface),
+      which picks the turn (`best_quarter_turn`) and scores `--candidates`."""
+    from rpg_cli.mesh.marching import EmptySurfaceError, extract_mesh
+    from rpg_cli.mesh.volume import decode_dense, grid_points
+
+    n = int(resolution) + 1
+    grid = decode_dense(sdf_fn, resolution, bounds=bounds, batch_size=batch_size).grid.reshape(-1)
+    hull_grid = hull(grid_points(resolution, bounds)).reshape(-1).to(grid.dtype)
+    masks, w2c, K = (torch.as_tensor(np.asarray(x)) for x in views)
+    kept, iou = [], []
+    for k in range(4):
+        g = grid[quarter_turn_index(resolution, bounds, k)]
+        inside = g > 0
+        kept.append(float((hull_grid[inside] > 0).double().mean()) if bool(inside.any()) else 1.0)
+        clipped = torch.minimum(g, slope * hull_grid).view(n, n, n)
+        try:
+            v, f = extract_mesh(clipped, bounds=bounds, level=0.0)
+        except EmptySurfaceError:
+            iou.append(0.0)
+            continue
+        iou.append(float(silhouette_scores(v, f, masks.bool(), w2c.double(), K.double()).mean()))
+    return {"kept": kept, "iou": iou}
+
+
 def hull_kept_fractions(sdf_fn, hull, resolution: int, bounds: float, batch_size: int) -> list[float]:
     """For k = 0..3, the fraction of the solid's grid points (sdf > 0, on a `resolution` grid over ±`bounds`)
     that lie inside the hull once the solid is turned by k·90° about +Y (`quarter_turn`): 1.0 each when the
@@ -140,11 +192,11 @@ def hull_kept_fraction(sdf_fn, hull, resolution: int, bounds: float, batch_size:
     return hull_kept_fractions(sdf_fn, hull, resolution, bounds, batch_size)[0]
 
 
-def best_quarter_turn(kept: list[float], min_gain: float) -> int:
-    """The quarter turn k (0..3) that keeps the most of the solid inside the hull (`hull_kept_fractions`), when
-    it keeps at least `min_gain` more than the solid as generated; else 0 (the first of equals)."""
-    k = max(range(4), key=lambda i: (kept[i], -i))
-    return k if kept[k] >= kept[0] + min_gain else 0
+def best_quarter_turn(scores: list[float], min_gain: float) -> int:
+    """The quarter turn k (0..3) with the highest score (`hull_fit`'s silhouette IoU), when it scores at least
+    `min_gain` more than the solid as generated; else 0 (the first of equals)."""
+    k = max(range(4), key=lambda i: (scores[i], -i))
+    return k if scores[k] >= scores[0] + min_gain else 0
 
 
 def turned(sdf_fn, k: int):
@@ -175,21 +227,24 @@ def decoded_field(ctx: StageContext, z_scaled: torch.Tensor):
     return vae.sdf_fn(tokens), batch
 
 
-def fitted_to_hull(fn, field, params: Mapping[str, Any], batch: int):
-    """The solid `fn` turned by the quarter turn about +Y that fits the hull `field` best, then clipped to it
-    (`params["hull_clip"]`'s settings; skipped when it would keep less than `keep_min`) -> (field function, clip
-    report: kept fractions per turn and of the turn taken, the turn, whether it clipped; decoder queries)."""
+def fitted_to_hull(fn, field, params: Mapping[str, Any], batch: int, views):
+    """The solid `fn` turned by the quarter turn about +Y that fits the hull `field` of `views` (masks, w2c, K)
+    best, then clipped to it (`params["hull_clip"]`'s settings; skipped when it would keep less than `keep_min`)
+    -> (field function, clip report: kept fractions and silhouette IoUs per turn, those of the turn taken, the
+    turn, whether it clipped; decoder queries; the clipped solid's IoU on the check grid, or None unclipped)."""
     hc = params["hull_clip"]
     check = min(int(params["octree_resolution"]), int(hc["check_resolution"]))
-    kept = hull_kept_fractions(fn, field, check, params["bounds"], batch)
-    k = best_quarter_turn(kept, float(hc["turn_min_gain"]))
+    fit = hull_fit(fn, field, views, check, params["bounds"], batch, slope=float(hc["slope"]))
+    kept, iou = fit["kept"], fit["iou"]
+    k = best_quarter_turn(iou, float(hc["turn_min_gain"]))
     clipped = kept[k] >= float(hc["keep_min"])
     k = k if clipped else 0  # no clip, no turn: the solid stays as generated
     clip = {"hull_kept": round(kept[k], 4), "hull_kept_turns": [round(x, 4) for x in kept],
+            "hull_iou": round(iou[k], 4), "hull_iou_turns": [round(x, 4) for x in iou],
             "hull_turn_deg": 90 * k, "hull_clipped": clipped}
     if clipped:
         fn = hull_clipped(turned(fn, k), field, slope=float(hc["slope"]))
-    return fn, clip, (check + 1) ** 3
+    return fn, clip, (check + 1) ** 3, (iou[k] if clipped else None)
 
 
 def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[str, Any], hull=None):
@@ -207,7 +262,7 @@ def latents_to_mesh(ctx: StageContext, z_scaled: torch.Tensor, params: Mapping[s
     check_queries = 0
     if hull is not None:  # the settings are the stage's parameters (`params["hull_clip"]`, see `params`)
         field = hull_field(*hull, margin_px=float(params["hull_clip"]["margin_px"]))
-        fn, clip, check_queries = fitted_to_hull(fn, field, params, batch)
+        fn, clip, check_queries, _ = fitted_to_hull(fn, field, params, batch, hull)
     if params["hierarchical"]:
         vol = decode_hierarchical(fn, R, bounds=params["bounds"], level=params["level"], band=params.get("band", 0.95),
                                   batch_size=batch)
@@ -245,7 +300,8 @@ def silhouette_scores(vertices: torch.Tensor, faces: torch.Tensor, masks: torch.
 def candidate_scores(ctx: StageContext, z: torch.Tensor, params: Mapping[str, Any], views, hull=None):
     """Candidates' latents `[N, T, C]` -> (`[N]` mean silhouette IoU over the views, decoder queries): each
     solid as `latents_to_mesh` would mesh it (turned and clipped to `hull` where given), meshed on the
-    `CANDIDATE_RESOLUTION` grid and seen through the views `(masks, w2c, K)` (`silhouette_scores`)."""
+    `CANDIDATE_RESOLUTION` grid and seen through the views `(masks, w2c, K)` (`silhouette_scores`; for a
+    clipped solid that is `hull_fit`'s score of the turn taken, on the check grid)."""
     from rpg_cli.mesh.marching import extract_mesh
     from rpg_cli.mesh.volume import decode_dense
 
@@ -256,8 +312,12 @@ def candidate_scores(ctx: StageContext, z: torch.Tensor, params: Mapping[str, An
     for zi in z:
         fn, batch = decoded_field(ctx, zi)
         if field is not None:
-            fn, _, q = fitted_to_hull(fn, field, params, batch)
+            fn, _, q, score = fitted_to_hull(fn, field, params, batch, hull)
             queries += q
+            if score is not None and res == min(int(params["octree_resolution"]),
+                                                int(params["hull_clip"]["check_resolution"])):
+                scores.append(score)  # the clipped solid, meshed on this very grid, already scored
+                continue
         vol = decode_dense(fn, res, bounds=params["bounds"], batch_size=batch)
         queries += vol.num_queries
         v, f = extract_mesh(vol.grid, bounds=params["bounds"], level=params["level"])
