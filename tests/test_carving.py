@@ -175,7 +175,7 @@ def test_a_solid_turned_a_quarter_against_the_hull_is_turned_back_before_the_cli
     fit = hull_fit(bar_z, hull_field(*views), views, 32, 1.01, 8000)
     assert fit["kept"][0] < 0.5 and fit["kept"][1] == pytest.approx(1.0) and fit["kept"][3] == pytest.approx(1.0)
     assert fit["iou"][0] < 0.5 < 0.85 < min(fit["iou"][1], fit["iou"][3])
-    k = best_quarter_turn(fit["iou"], HULL_TURN_MIN_GAIN)
+    k = best_quarter_turn(fit["iou"], fit["kept"], HULL_TURN_MIN_GAIN)
     assert k == 1  # the first of the equal best
     X = torch.tensor([[0.7, 0.0, 0.0], [0.0, 0.0, 0.7]], dtype=torch.float64)
     assert (turned(bar_z, k)(X) > 0).tolist() == [True, False]  # now along X
@@ -184,16 +184,24 @@ def test_a_solid_turned_a_quarter_against_the_hull_is_turned_back_before_the_cli
                           torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
     # a solid that fits as generated is never turned, nor for a gain under the threshold
     bar_x = _box([0.8, 0.2, 0.2])
-    assert best_quarter_turn(hull_fit(bar_x, hull_field(*views), views, 32, 1.01, 8000)["iou"], HULL_TURN_MIN_GAIN) == 0
-    assert best_quarter_turn([0.50, 0.51, 0.5, 0.5], 0.02) == 0
-    assert best_quarter_turn([0.50, 0.51, 0.7, 0.5], 0.02) == 2
+    fit_x = hull_fit(bar_x, hull_field(*views), views, 32, 1.01, 8000)
+    assert best_quarter_turn(fit_x["iou"], fit_x["kept"], HULL_TURN_MIN_GAIN) == 0
+    same = [0.9] * 4
+    assert best_quarter_turn([0.50, 0.51, 0.5, 0.5], same, 0.02) == 0
+    assert best_quarter_turn([0.50, 0.51, 0.7, 0.5], same, 0.02) == 2
+    # a turn that fills the silhouettes more but spills more out of the hull is not taken (an ellipsoid whose
+    # solved cameras cannot tell its axes: the turned candidate scored 0.885 against 0.805, and 0.093 CD against
+    # 0.050); the best of the turns that keep no less is
+    assert best_quarter_turn([0.805, 0.885, 0.816, 0.860], [0.972, 0.964, 0.960, 0.967], 0.02) == 0
+    assert best_quarter_turn([0.805, 0.885, 0.816, 0.860], [0.972, 0.964, 0.960, 0.972], 0.02) == 3
 
 
 def test_one_view_keeps_the_turn_that_fills_its_silhouette_not_the_one_that_fits_inside_it():
     """One photo's hull is its silhouette drawn out in depth. A solid generated too large (wide along X,
     as the view sees the object) fits inside it better turned edge-on (the kept fraction rises), but then the clip
     keeps a sliver of what the view saw; the silhouette IoU keeps it as generated."""
-    from rpg_cli.stages.extract import HULL_TURN_MIN_GAIN, best_quarter_turn, fitted_to_hull, hull_field, hull_fit
+    from rpg_cli.stages.extract import (HULL_TURN_MIN_GAIN, HULL_TURN_SCORE, best_quarter_turn, fitted_to_hull,
+                                        hull_field, hull_fit)
 
     f = 48 / math.tan(math.radians(20.0))
     K = torch.tensor([[[f, 0.0, 48.0], [0.0, f, 48.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
@@ -202,10 +210,10 @@ def test_one_view_keeps_the_turn_that_fills_its_silhouette_not_the_one_that_fits
     fit = hull_fit(_box([0.95, 0.7, 0.25]), hull_field(*views), views, 32, 1.01, 8000)
     assert fit["kept"][1] > fit["kept"][0] + 0.1  # inside-the-hull would turn it edge-on
     assert fit["iou"][0] > 0.9 and fit["iou"][0] > fit["iou"][1] + 0.2
-    assert best_quarter_turn(fit["iou"], HULL_TURN_MIN_GAIN) == 0
+    assert best_quarter_turn(fit["iou"], fit["kept"], HULL_TURN_MIN_GAIN) == 0
     params = {"octree_resolution": 256, "bounds": 1.01,
               "hull_clip": {"margin_px": 1.0, "slope": 20.0, "keep_min": 0.25, "check_resolution": 32,
-                            "turn_min_gain": HULL_TURN_MIN_GAIN, "turn_score": "mean_silhouette_iou"}}
+                            "turn_min_gain": HULL_TURN_MIN_GAIN, "turn_score": HULL_TURN_SCORE}}
     _, clip, queries, score = fitted_to_hull(_box([0.95, 0.7, 0.25]), hull_field(*views), params, 8000, views)
     assert clip["hull_turn_deg"] == 0 and clip["hull_clipped"] is True and queries == 33 ** 3
     assert score == pytest.approx(fit["iou"][0]) and clip["hull_kept"] == pytest.approx(fit["kept"][0], abs=1e-4)

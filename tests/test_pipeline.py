@@ -367,7 +367,8 @@ def test_hull_clip_keeps_the_mesh_inside_the_masks_cones(base, tmp_path):
     assert meta["hull_turn_deg"] in (0, 90, 180, 270) and len(meta["hull_kept_turns"]) == 4
     k = meta["hull_turn_deg"] // 90
     assert meta["hull_kept"] == meta["hull_kept_turns"][k] and len(meta["hull_iou_turns"]) == 4
-    assert meta["hull_iou"] == meta["hull_iou_turns"][k] >= max(meta["hull_iou_turns"]) - 0.02  # the turn that fits
+    assert meta["hull_iou"] == meta["hull_iou_turns"][k] >= meta["hull_iou_turns"][0]  # a turn only where it fits
+    assert meta["hull_kept"] >= meta["hull_kept_turns"][0]  # better, inside the hull no less
     free = run_pipeline(replace(hull, hull_clip=False), wd)
     assert computed(free) == ["extract"] and free.artifacts["extract"].header["params"]["hull_clip"] is False
     rec, seg = clipped.artifacts["reconstruct"], clipped.artifacts["segment"]

@@ -44,14 +44,15 @@ HULL_CHECK_RESOLUTION = 32
 """The grid on which `HULL_KEEP_MIN` is checked (33³ decoder queries)."""
 HULL_TURN_MIN_GAIN = 0.02
 """The solid is turned by a quarter turn about +Y before it is clipped when the turned, clipped solid's mean
-silhouette IoU against the masks is at least this much higher than unturned (`hull_fit`, `best_quarter_turn`):
+silhouette IoU against the masks is at least this much higher than unturned, and no less of it lies inside the
+hull (`hull_fit`, `best_quarter_turn`):
 the canonical frame is fixed up to quarter turns about +Y (method.md §4), and the shape model may put a long
 object's length along Z where the views' cameras, squared to the hull's axes, have it along X; clipped
 unturned, the two would cut each other to their intersection. The score is the silhouettes' agreement, not the
 fraction of the solid inside the hull: a turn that makes the solid thinner than the masks always fits inside
 (one photo's hull is its silhouette drawn out in depth, which a seahorse turned edge-on fits), but then the
 clip keeps a sliver of what the view saw."""
-HULL_TURN_SCORE = "mean_silhouette_iou"
+HULL_TURN_SCORE = "mean_silhouette_iou, kept not lower"
 """What `best_quarter_turn` maximises (recorded in the stage's parameters, so a change re-extracts)."""
 CAMERAS_FROM_MASKS = ("hull", "cameras", "carve")
 """`--mask-refine` modes whose cameras are solved or refined to agree with the masks."""
@@ -192,11 +193,15 @@ def hull_kept_fraction(sdf_fn, hull, resolution: int, bounds: float, batch_size:
     return hull_kept_fractions(sdf_fn, hull, resolution, bounds, batch_size)[0]
 
 
-def best_quarter_turn(scores: list[float], min_gain: float) -> int:
-    """The quarter turn k (0..3) with the highest score (`hull_fit`'s silhouette IoU), when it scores at least
-    `min_gain` more than the solid as generated; else 0 (the first of equals)."""
-    k = max(range(4), key=lambda i: (scores[i], -i))
-    return k if scores[k] >= scores[0] + min_gain else 0
+def best_quarter_turn(iou: list[float], kept: list[float], min_gain: float) -> int:
+    """The quarter turn k (0..3) with the best silhouette IoU (`hull_fit`) among those that keep at least as much
+    of the solid inside the hull as the solid as generated, when its IoU is at least `min_gain` above the
+    unturned one; else 0 (the first of equals). A solid laid along the wrong axis gains on both counts once turned;
+    a turn that only fills the silhouettes more while more of it spills out is a bulkier fit of cameras that
+    cannot tell (an ellipsoid from wrongly solved views), not the solid's axis."""
+    allowed = [i for i in range(4) if kept[i] >= kept[0]]
+    k = max(allowed, key=lambda i: (iou[i], -i))
+    return k if iou[k] >= iou[0] + min_gain else 0
 
 
 def turned(sdf_fn, k: int):
@@ -236,7 +241,7 @@ def fitted_to_hull(fn, field, params: Mapping[str, Any], batch: int, views):
     check = min(int(params["octree_resolution"]), int(hc["check_resolution"]))
     fit = hull_fit(fn, field, views, check, params["bounds"], batch, slope=float(hc["slope"]))
     kept, iou = fit["kept"], fit["iou"]
-    k = best_quarter_turn(iou, float(hc["turn_min_gain"]))
+    k = best_quarter_turn(iou, kept, float(hc["turn_min_gain"]))
     clipped = kept[k] >= float(hc["keep_min"])
     k = k if clipped else 0  # no clip, no turn: the solid stays as generated
     clip = {"hull_kept": round(kept[k], 4), "hull_kept_turns": [round(x, 4) for x in kept],
