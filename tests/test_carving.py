@@ -160,8 +160,8 @@ def test_quarter_turn_index_samples_the_turned_solid_on_the_same_grid():
     grid = decode_dense(lopsided, 16, bounds=1.01).grid.reshape(-1)
     for k in range(4):
         direct = decode_dense(turned(lopsided, k), 16, bounds=1.01).grid.reshape(-1)
-        assert torch.allclose(grid[quarter_turn_index(16, 1.01, k)], direct, atol=1e-5), k
-    assert not torch.allclose(grid[quarter_turn_index(16, 1.01, 1)], grid)
+        assert torch.allclose(grid[quarter_turn_index(16, k)], direct, atol=1e-5), k
+    assert not torch.allclose(grid[quarter_turn_index(16, 1)], grid)
 
 
 def test_a_solid_turned_a_quarter_against_the_hull_is_turned_back_before_the_clip():

@@ -41,17 +41,16 @@ HULL_KEEP_MIN = 0.25
 `HULL_CHECK_RESOLUTION`): then the cameras and the generated shape disagree, and the hull would cut the
 object apart (a solid from random noise may spill over the silhouettes by half: the shipped lamp keeps 44 %)."""
 HULL_CHECK_RESOLUTION = 32
-"""The grid on which `HULL_KEEP_MIN` is checked (33³ decoder queries)."""
+"""The grid on which `HULL_KEEP_MIN` is checked and the quarter turn chosen (`hull_fit`; 33³ decoder queries)."""
 HULL_TURN_MIN_GAIN = 0.02
 """The solid is turned by a quarter turn about +Y before it is clipped when the turned, clipped solid's mean
 silhouette IoU against the masks is at least this much higher than unturned, and no less of it lies inside the
-hull (`hull_fit`, `best_quarter_turn`):
-the canonical frame is fixed up to quarter turns about +Y (method.md §4), and the shape model may put a long
-object's length along Z where the views' cameras, squared to the hull's axes, have it along X; clipped
-unturned, the two would cut each other to their intersection. The score is the silhouettes' agreement, not the
-fraction of the solid inside the hull: a turn that makes the solid thinner than the masks always fits inside
-(one photo's hull is its silhouette drawn out in depth, which a seahorse turned edge-on fits), but then the
-clip keeps a sliver of what the view saw."""
+hull (`hull_fit`, `best_quarter_turn`): the canonical frame is fixed up to quarter turns about +Y (method.md §4),
+and the shape model may put a long object's length along Z where the views' cameras, squared to the hull's
+axes, have it along X; clipped unturned, the two would cut each other to their intersection. The score is the
+silhouettes' agreement, not the fraction of the solid inside the hull: a turn that makes the solid thinner than
+the masks always fits inside (one photo's hull is its silhouette drawn out in depth, which a seahorse turned
+edge-on fits), but then the clip keeps a sliver of what the view saw."""
 HULL_TURN_SCORE = "mean_silhouette_iou, kept not lower"
 """What `best_quarter_turn` maximises (recorded in the stage's parameters, so a change re-extracts)."""
 CAMERAS_FROM_MASKS = ("hull", "cameras", "carve")
@@ -129,11 +128,11 @@ def quarter_turn(k: int) -> torch.Tensor:
     return turn_about_y(k * math.pi / 2).round()
 
 
-def quarter_turn_index(resolution: int, bounds: float, k: int) -> torch.Tensor:
-    """`[(R+1)^3]` flat `ij` indices into the grid of `grid_points(resolution, bounds)`: entry i is the grid point
-    R_kᵀ·X_i, where R_k = `quarter_turn(k)`, so that `grid.reshape(-1)[index]` samples the solid turned by k·90°
-    (`turned`) at every grid point without decoding it again. The grid is symmetric about the origin, so a quarter
-    turn about +Y permutes its points."""
+def quarter_turn_index(resolution: int, k: int) -> torch.Tensor:
+    """`[(R+1)^3]` flat `ij` indices into the grid of `grid_points(resolution, bounds)` (any bounds): entry i is
+    the grid point R_kᵀ·X_i, where R_k = `quarter_turn(k)`, so that `grid.reshape(-1)[index]` samples the solid
+    turned by k·90° (`turned`) at every grid point without decoding it again. The grid is symmetric about the
+    origin, so a quarter turn about +Y permutes its points."""
     n = int(resolution) + 1
     i, j, l = torch.meshgrid(*(torch.arange(n),) * 3, indexing="ij")
     c = torch.stack((i, j, l), dim=-1).reshape(-1, 3).double() - (n - 1) / 2  # centred index = position / cell
@@ -160,7 +159,7 @@ def hull_fit(sdf_fn, hull, views, resolution: int, bounds: float, batch_size: in
     masks, w2c, K = (torch.as_tensor(np.asarray(x)) for x in views)
     kept, iou = [], []
     for k in range(4):
-        g = grid[quarter_turn_index(resolution, bounds, k)]
+        g = grid[quarter_turn_index(resolution, k)]
         inside = g > 0
         kept.append(float((hull_grid[inside] > 0).double().mean()) if bool(inside.any()) else 1.0)
         clipped = torch.minimum(g, slope * hull_grid).view(n, n, n)
@@ -171,26 +170,6 @@ def hull_fit(sdf_fn, hull, views, resolution: int, bounds: float, batch_size: in
             continue
         iou.append(float(silhouette_scores(v, f, masks.bool(), w2c.double(), K.double()).mean()))
     return {"kept": kept, "iou": iou}
-
-
-def hull_kept_fractions(sdf_fn, hull, resolution: int, bounds: float, batch_size: int) -> list[float]:
-    """For k = 0..3, the fraction of the solid's grid points (sdf > 0, on a `resolution` grid over ±`bounds`)
-    that lie inside the hull once the solid is turned by k·90° about +Y (`quarter_turn`): 1.0 each when the
-    field has no inside there. The cube maps onto itself under these turns, so no point leaves the grid."""
-    from rpg_cli.mesh.volume import decode_dense, grid_points
-
-    grid = decode_dense(sdf_fn, resolution, bounds=bounds, batch_size=batch_size).grid.reshape(-1)
-    inside = grid > 0
-    if not bool(inside.any()):
-        return [1.0] * 4
-    pts = grid_points(resolution, bounds).reshape(-1, 3)[inside]
-    return [float((hull(pts @ quarter_turn(k).to(pts.dtype).T) > 0).double().mean()) for k in range(4)]
-
-
-def hull_kept_fraction(sdf_fn, hull, resolution: int, bounds: float, batch_size: int) -> float:
-    """The fraction of the solid's grid points (sdf > 0, on a `resolution` grid over ±`bounds`) inside the hull
-    (1.0 when the field has no inside there)."""
-    return hull_kept_fractions(sdf_fn, hull, resolution, bounds, batch_size)[0]
 
 
 def best_quarter_turn(iou: list[float], kept: list[float], min_gain: float) -> int:
