@@ -579,6 +579,59 @@ def test_decoder_finetune_tools_refuse_bad_input_in_one_line_with_nothing_writte
     assert len(res.stderr.strip().splitlines()) == 1 and not out.exists()
 
 
+def test_a_dit_run_may_warm_start_from_a_shipped_pair_in_another_vaes_latent_space(tmp_path):
+    """`--init-from FOLDER --new-latent-space`: the run starts at FOLDER's DiT and conditioner although its VAE encodes
+    otherwise (a VAE trained afresh, same tokens x channels); the exports and a `ship_tiny.py shape-v2` pair record
+    the warm start, and `shape-dit` refuses to put it under FOLDER's VAE. Latents of another token shape, or the flag
+    without --init-from: the argparse error line names it, exit 2, nothing written."""
+    from rpg_cli.models.hunyuan.loader import from_pretrained
+    from rpg_cli.models.hunyuan.vae import ShapeVAE
+
+    base = tmp_path / "base"
+    _tiny_shipped(base)
+    fresh = tmp_path / "vae_fresh.pt"
+    _vae_export_of(base, fresh, encoder_shift=0.05)  # another latent space of the same token shape
+    data = tmp_path / "data"
+    _write_data(data, "train", range(0, 3))
+    _write_data(data, "val", range(0, 2))
+    run, export = tmp_path / "run", tmp_path / "export"
+    cmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--batch", "2", "--val-every", "1", "--val-shapes", "2",
+           "--threads", "1", "--data", str(data), "--warmup", "1", "--latents", str(tmp_path / "lat")]
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    res = subprocess.run(cmd + ["--vae", str(fresh), "--run", str(run), "--export", str(export), "--init-from",
+                                str(base), "--new-latent-space", "--total-steps", "1", "--lr", "1e-12"],
+                         capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr
+    before = from_pretrained(base)
+    ck = torch.load(run / "ckpt.pt", weights_only=False)
+    assert ck["run"]["args"]["new_latent_space"] is True and ck["run"]["args"]["init_from"] == str(base)
+    start = {**{f"dit.{k}": v for k, v in before.dit.state_dict().items()},
+             **{f"cond.{k}": v for k, v in before.conditioner.state_dict().items()}}
+    assert max((ck["model"][k] - v).abs().max().item() for k, v in start.items()) < 1e-6
+    best = torch.load(export / "best.pt", weights_only=False)
+    assert best["meta"]["new_latent_space"] is True and best["meta"]["init_from"] == str(base)
+    ship = load_tool("ship_tiny")
+    m = from_pretrained(ship.ship_shape_v2(fresh, export / "best.pt", tmp_path / "shipped"))
+    dit_entry = m.rpg["training"]["dit"]
+    assert dit_entry["init_from"] == str(base) and dit_entry["new_latent_space"] is True
+    assert not torch.equal(m.vae.state_dict()["pre_kl.weight"], before.vae.state_dict()["pre_kl.weight"])
+    with pytest.raises(SystemExit, match="encodes unlike"):  # its DiT reads the fresh VAE's latents, not base's
+        ship.ship_dit_finetune(export / "best.pt", base, tmp_path / "refused")
+    assert not (tmp_path / "refused").exists()
+
+    other = tmp_path / "vae_other_tokens.pt"
+    params = dict(TINY_VAE, num_latents=8, scale_factor=0.5)
+    torch.save({"params": params, "state_dict": ShapeVAE(**params).state_dict(), "meta": {}}, other)
+    for extra, says, folder in ((["--vae", str(other), "--init-from", str(base), "--new-latent-space"], "tokens",
+                                 "other_tokens"),
+                                (["--vae", str(fresh), "--new-latent-space"], "only with --init-from", "no_init")):
+        r2, e2 = tmp_path / folder / "run", tmp_path / folder / "export"
+        res = subprocess.run(cmd + ["--run", str(r2), "--export", str(e2)] + extra, capture_output=True, text=True,
+                             env=env)
+        assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr, res.stderr
+        assert says in res.stderr.strip().splitlines()[-1] and not (tmp_path / folder).exists()
+
+
 def _vae_export_of(folder: Path, path: Path, decoder_shift: float = 0.0, encoder_shift: float = 0.0) -> None:
     """`folder`'s VAE as a train_vae_v2.py export, its decoder (and, to make a wrong one, its encoder) moved."""
     from rpg_cli.models.hunyuan.loader import from_pretrained

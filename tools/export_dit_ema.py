@@ -57,7 +57,7 @@ def _meta(run: dict, step: int, vae_tag: str, raw: bool = False) -> dict:
             "shapes": int(run.get("cursor", {}).get("n", 0)), "size": args.get("size"),
             "cond_dropout": args.get("cond_dropout"), "bf16": bool(args.get("bf16", False)),
             "pair_tokens": bool(args.get("pair_tokens", False)), "views_per_sample": f"1-{D.MAX_VIEWS}",
-            "init_from": args.get("init_from"),
+            "init_from": args.get("init_from"), "new_latent_space": bool(args.get("new_latent_space", False)),
             "recipe": recipe}
 
 

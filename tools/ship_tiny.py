@@ -155,6 +155,9 @@ def ship_shape_v2(vae_best: Path, dit_best: Path, out: Path = SHAPE_DIR, dtype: 
                     "cond_dropout": dm.get("cond_dropout"), "bf16_autocast": bool(dm.get("bf16", True)),
                     "vae_tag": dm.get("vae_tag"),
                     **({"val_step": dm["val_step"]} if dm.get("val_step") is not None else {}),
+                    # a warm start: the shipped pair it began from, and whether it learned another VAE's space
+                    **({"init_from": dm["init_from"], "new_latent_space": bool(dm.get("new_latent_space"))}
+                       if dm.get("init_from") else {}),
                     **({"recipe": dm["recipe"]} if dm.get("recipe") else {})},
             "renders": "tools/make_world_data.py --views --appearance: bench camera protocol, seeded appearance, "
                        "112 px object crops; DINO inputs by the pipeline's preprocess_image (mask = depth > 0)",

@@ -24,7 +24,9 @@ Data (tools/make_world_data.py, one plan): `geo_*.npz` for the shapes and `views
 
 `--init-from FOLDER` starts a new run from a shipped shape model's DiT and conditioner (their sizes, recorded in the
 run; `--size` is then unused), in that model's latent space: `--vae` must encode as FOLDER's VAE does, e.g. the
-decoder fine-tune `train_vae_v2.py --init-from FOLDER --freeze-encoder` exports (`shipped_start`).
+decoder fine-tune `train_vae_v2.py --init-from FOLDER --freeze-encoder` exports (`shipped_start`). With
+`--new-latent-space` the pair is a warm start for another VAE's space of the same tokens x channels (a VAE trained
+afresh, e.g. `train_vae_v2.py --size xs`): its image features and attention carry over, the DiT relearns the tokens.
 
 Resumable as the other v2 trainers (tools/train_common.py): `checkpoints/dit_v2-<size>/ckpt.pt` + curve;
 the best weights by validation loss go to runs/dit_v2-<size>/best.pt with the VAE's lineage; tools/ship_tiny.py
@@ -286,13 +288,16 @@ class StartError(ValueError):
     """`--init-from` cannot start this run (a folder that is not a usable shape model, or a VAE of another space)."""
 
 
-def shipped_start(folder: Path, vx: dict) -> tuple[dict, dict, dict[str, torch.Tensor]]:
+def shipped_start(folder: Path, vx: dict, new_space: bool = False) -> tuple[dict, dict, dict[str, torch.Tensor]]:
     """A shipped shape model (official layout, e.g. src/rpg_cli/weights/rpg-tiny) as the start of a new run:
     -> (its DiT params, its DINO config, a `Pair` state dict of its DiT and conditioner).
 
-    The run fine-tunes that pair in its own latent space, so the `--vae` export `vx` must encode exactly as the
-    folder's VAE does (encoder side and scale_factor equal to the bit; a `train_vae_v2.py --init-from FOLDER
-    --freeze-encoder` export qualifies). Anything else is a StartError naming what differs."""
+    By default the run fine-tunes that pair in its own latent space, so the `--vae` export `vx` must encode
+    exactly as the folder's VAE does (encoder side and scale_factor equal to the bit; a `train_vae_v2.py
+    --init-from FOLDER --freeze-encoder` export qualifies). With `new_space` the pair is only a warm start for
+    the latent space of another VAE of the same token shape (tokens x channels): the conditioner's image
+    features and the DiT's attention carry over, the DiT relearns what the tokens mean. Anything else is a
+    StartError naming what differs."""
     from rpg_cli.errors import RpgError
     from rpg_cli.models.hunyuan.loader import from_pretrained
 
@@ -310,8 +315,12 @@ def shipped_start(folder: Path, vx: dict) -> tuple[dict, dict, dict[str, torch.T
         raise StartError(f"--init-from {folder}: its conditioner reads {dino.get('image_size')} px images in "
                          f"{dino.get('patch_size')} px patches, context {params.get('text_len')}; this trainer "
                          f"feeds {IMAGE_SIZE} px, {DINO_V2['patch_size']} px patches, {MAX_VIEWS} views")
-    moved = T.moved_encoder_keys(m.vae.state_dict(), vx["state_dict"])
-    if moved or float(vx["params"]["scale_factor"]) != float(m.scale_factor):
+    shape = (int(vx["params"]["num_latents"]), int(vx["params"]["embed_dim"]))
+    if shape != (int(params["input_size"]), int(params["in_channels"])):
+        raise StartError(f"--vae: its latents are {shape[0]} tokens x {shape[1]} channels, {folder}'s DiT reads "
+                         f"{params['input_size']} x {params['in_channels']}")
+    moved = [] if new_space else T.moved_encoder_keys(m.vae.state_dict(), vx["state_dict"])
+    if not new_space and (moved or float(vx["params"]["scale_factor"]) != float(m.scale_factor)):
         raise StartError(f"--vae: its encoder ({', '.join(moved[:3]) or 'scale_factor'}) differs from {folder}'s, so "
                          "the DiT would train on latents of another space (export one with train_vae_v2.py "
                          f"--init-from {folder} --freeze-encoder)")
@@ -377,9 +386,14 @@ def main() -> None:
     ap.add_argument("--init-from", type=Path, default=None,
                     help="a new run starts from this shipped shape model's DiT and conditioner (their sizes, not "
                          "--size's), in its latent space: --vae must share its encoder (`shipped_start`)")
+    ap.add_argument("--new-latent-space", action="store_true",
+                    help="with --init-from: the folder's pair is a warm start only; --vae may encode otherwise if its "
+                         "latents have the same tokens x channels (the run records it)")
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
     ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
+    if a.new_latent_space and a.init_from is None:
+        ap.error("--new-latent-space: only with --init-from")
     if a.half_tokens is not None and not 0.0 <= a.half_tokens <= 1.0:
         ap.error(f"--half-tokens: a share in [0, 1], got {a.half_tokens}")
     family_repeat = T.parse_family_repeats(a.family_repeat) if a.family_repeat is not None else None  # before any work
@@ -400,7 +414,7 @@ def main() -> None:
             params, dino = prev["dit_params"], prev["dino_config"]
         elif a.init_from is not None:
             try:
-                params, dino, start = shipped_start(a.init_from, vx)
+                params, dino, start = shipped_start(a.init_from, vx, new_space=a.new_latent_space)
             except StartError as e:
                 ap.error(str(e))
         else:
@@ -581,7 +595,8 @@ def export(model: Pair, params: dict, dino: dict, path: Path, a, vx: dict, st: T
                    "meta": {"step": st.step, "val": st.best_val, "size": a.size, "wall_s": timer.elapsed(),
                             "shapes": shapes, "weights": weights, "bf16": a.bf16, "cond_dropout": a.cond_dropout,
                             "views_per_sample": f"1-{MAX_VIEWS}", "vae": str(a.vae), "vae_tag": vae_tag(a.vae),
-                            "vae_meta": vx.get("meta", {}), "init_from": st.args.get("init_from")}}, path)
+                            "vae_meta": vx.get("meta", {}), "init_from": st.args.get("init_from"),
+                            "new_latent_space": bool(st.args.get("new_latent_space", False))}}, path)
 
 
 if __name__ == "__main__":
