@@ -319,11 +319,12 @@ def shipped_start(folder: Path, vx: dict, new_space: bool = False) -> tuple[dict
     if shape != (int(params["input_size"]), int(params["in_channels"])):
         raise StartError(f"--vae: its latents are {shape[0]} tokens x {shape[1]} channels, {folder}'s DiT reads "
                          f"{params['input_size']} x {params['in_channels']}")
-    moved = [] if new_space else T.moved_encoder_keys(m.vae.state_dict(), vx["state_dict"])
-    if not new_space and (moved or float(vx["params"]["scale_factor"]) != float(m.scale_factor)):
-        raise StartError(f"--vae: its encoder ({', '.join(moved[:3]) or 'scale_factor'}) differs from {folder}'s, so "
-                         "the DiT would train on latents of another space (export one with train_vae_v2.py "
-                         f"--init-from {folder} --freeze-encoder)")
+    if not new_space:  # a fine-tune in the folder's own space: the encoder must be its, to the bit
+        moved = T.moved_encoder_keys(m.vae.state_dict(), vx["state_dict"])
+        if moved or float(vx["params"]["scale_factor"]) != float(m.scale_factor):
+            raise StartError(f"--vae: its encoder ({', '.join(moved[:3]) or 'scale_factor'}) differs from {folder}'s, "
+                             "so the DiT would train on latents of another space (export one with train_vae_v2.py "
+                             f"--init-from {folder} --freeze-encoder)")
     state = {f"dit.{k}": v.detach().float().clone() for k, v in m.dit.state_dict().items()}
     state.update({f"cond.{k}": v.detach().float().clone() for k, v in m.conditioner.state_dict().items()})
     return params, dino, state
