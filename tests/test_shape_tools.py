@@ -526,13 +526,17 @@ def test_a_decoder_finetune_keeps_the_latent_space_and_ships_under_the_same_dit(
            "--val-shapes", "2", "--threads", "1", "--data", str(data), "--run", str(run), "--export", str(export),
            "--warmup", "1", "--lr", "1e-2"]
     env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
-    subprocess.run(cmd + ["--init-from", str(base), "--freeze-encoder"], check=True, capture_output=True, env=env)
+    subprocess.run(cmd + ["--init-from", str(base), "--freeze-encoder", "--latent-noise", "0.2"], check=True,
+                   capture_output=True, env=env)
     subprocess.run(cmd + ["--extend-to", "3"], check=True, capture_output=True, env=env)  # flags kept by the run
     assert "decoder side" in (export / "train.log").read_text()
     before = from_pretrained(base)
     old = before.vae.state_dict()
     final = torch.load(run / "ckpt.pt", weights_only=False)
     assert final["run"]["step"] == 3 and final["run"]["args"]["freeze_encoder"]
+    assert final["run"]["args"]["latent_noise"] == 0.2  # kept: the resumed sitting still noises and picks on noise
+    last = final["run"]["history"][-1]
+    assert last["val"] == last["val_full_noised"] and last["val_full_noised"] != last["val_full"]
     now = {k[len("model."):] if k.startswith("model.") else k: v for k, v in final["model"].items()}
     assert all(torch.equal(v, now[k]) for k, v in old.items() if k.startswith(("encoder.", "pre_kl.")))
     assert any(not torch.equal(v, now[k]) for k, v in old.items() if k.startswith("geo_decoder."))
@@ -552,6 +556,32 @@ def test_a_decoder_finetune_keeps_the_latent_space_and_ships_under_the_same_dit(
     torch.save(moved, tmp_path / "moved.pt")
     with pytest.raises(SystemExit, match="encoder"):
         ship.ship_decoder_finetune(tmp_path / "moved.pt", base, tmp_path / "refused")
+
+
+def test_latent_noise_perturbs_the_decoded_latent_by_its_own_std_per_shape():
+    """forward_loss's `latent_noise`: zero noise is the clean loss; a seeded generator gives the same noised loss twice;
+    noise on one shape of two leaves the other's prediction unchanged."""
+    tv = load_tool("train_vae_v2")
+    torch.manual_seed(0)
+    vae = tv.ShapeVAE(**TINY_VAE).eval()
+    rng = np.random.default_rng(0)
+    surf = torch.from_numpy(_sphere_surface(256, rng)).float()
+    rows = torch.stack([torch.cat([surf, torch.zeros(256, 1)], 1)] * 2)
+    xyz = torch.from_numpy(rng.uniform(-1, 1, (2, 64, 3)).astype(np.float32))
+    sdf = 0.7 - xyz.norm(dim=-1)
+    batch = (rows, rows[:, :16], xyz, sdf)
+    clean = tv.forward_loss(vae, batch, 0.0, False, False)[1]
+    zero = tv.forward_loss(vae, batch, 0.0, False, False, torch.zeros(2), torch.Generator().manual_seed(1))[1]
+    assert torch.equal(clean, zero)
+    a = tv.forward_loss(vae, batch, 0.0, False, False, torch.tensor([0.5, 0.5]), torch.Generator().manual_seed(1))[1]
+    b = tv.forward_loss(vae, batch, 0.0, False, False, torch.tensor([0.5, 0.5]), torch.Generator().manual_seed(1))[1]
+    assert torch.equal(a, b) and not torch.equal(a, clean)
+    seen = []
+    hook = vae.geo_decoder.register_forward_hook(lambda m, i, o: seen.append(o.detach().clone()))
+    tv.forward_loss(vae, batch, 0.0, False, False)
+    tv.forward_loss(vae, batch, 0.0, False, False, torch.tensor([0.0, 0.5]), torch.Generator().manual_seed(1))
+    hook.remove()
+    assert torch.equal(seen[0][0], seen[1][0]) and not torch.allclose(seen[0][1], seen[1][1])
 
 
 def test_carry_comments_keeps_the_figures_behind_unchanged_defaults():

@@ -116,12 +116,17 @@ def make_batch(D: dict, ids: np.ndarray, rng: np.random.Generator, mode: str, n_
     return torch.stack(surfs), torch.stack(queries), torch.stack(xyzs), torch.stack(sdfs)
 
 
-def forward_loss(vae: ShapeVAE, batch, kl_weight: float, sample: bool, bf16: bool):
+def forward_loss(vae: ShapeVAE, batch, kl_weight: float, sample: bool, bf16: bool,
+                 latent_noise: torch.Tensor | None = None, gen: torch.Generator | None = None):
+    """`latent_noise` [B] (latent units): each shape's latent gets that much extra Gaussian noise (drawn from `gen`)
+    before decoding."""
     surf, q, xyz, sdf = batch
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         mean, logvar = vae.encode_moments(surf, q)
         mean, logvar = mean.float(), logvar.float()
         z = mean + torch.exp(0.5 * logvar) * torch.randn_like(mean) if sample else mean
+        if latent_noise is not None:
+            z = z + latent_noise.view(-1, 1, 1) * torch.randn(z.shape, generator=gen)
         pred = vae.query_sdf(xyz, vae.decode(z)).float()
     target = (sdf * C.SDF_SCALE).clamp(-1, 1)
     rec = (pred - target).abs().mean()
@@ -131,16 +136,21 @@ def forward_loss(vae: ShapeVAE, batch, kl_weight: float, sample: bool, bf16: boo
 
 
 @torch.no_grad()
-def validate(vae: ShapeVAE, val: WorldGeo, n: int, pc: int, T_: int, bf16: bool) -> dict[str, float]:
-    """Posterior-mean L1 and sign accuracy on the first `n` val shapes, full and partial, fixed draws."""
+def validate(vae: ShapeVAE, val: WorldGeo, n: int, pc: int, T_: int, bf16: bool,
+             noised: float = 0.0) -> dict[str, float]:
+    """Posterior-mean L1 and sign accuracy on the first `n` val shapes, full and partial, fixed draws; with
+    `noised` > 0 also "full_noised": full clouds whose latents get that much Gaussian noise (fixed seed)."""
     vae.eval()
     out = {}
-    for mode in ("full", "partial_half"):
+    for mode in ("full", "partial_half") + (("full_noised",) if noised > 0 else ()):
         rng = np.random.default_rng(1234)
+        gen = torch.Generator().manual_seed(4321)
         recs, signs = [], []
         for s0 in range(0, min(n, len(val)), 8):
             ids = np.arange(s0, min(s0 + 8, n, len(val)))
-            _, rec, _, sign = forward_loss(vae, make_batch(val.cat, ids, rng, mode, 4096, pc, T_), 0.0, False, bf16)
+            sigma = torch.full((len(ids),), noised) if mode == "full_noised" else None
+            batch = make_batch(val.cat, ids, rng, mode.removesuffix("_noised"), 4096, pc, T_)
+            _, rec, _, sign = forward_loss(vae, batch, 0.0, False, bf16, sigma, gen)
             recs.append(rec.item() * len(ids))
             signs.append(sign.item() * len(ids))
         m = min(n, len(val))
@@ -224,6 +234,10 @@ def main() -> None:
     ap.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
                     help="a new run starts from this Hunyuan3D-2.1 folder's VAE (its architecture and weights, e.g. "
                          "the shipped rpg-tiny v1) instead of a fresh --size one (the run keeps it)")
+    ap.add_argument("--latent-noise", type=float, default=0.0, metavar="SIGMA",
+                    help="decoder robustness: each training latent gets Gaussian noise of std U(0, SIGMA) in the DiT's "
+                         "units (scale_factor * z has unit std), so latents a DiT samples slightly off decode to whole "
+                         "shapes; the best weights are then picked on val latents noised at SIGMA / 2 (the run keeps it)")
     ap.add_argument("--freeze-encoder", action="store_true",
                     help="train the decoder side only (post_kl, transformer, geo_decoder): the latent space, hence "
                          "any DiT trained on it and the scale_factor, stays as it was (the run keeps it)")
@@ -249,6 +263,7 @@ def main() -> None:
         kept = torch.load(ckpt, weights_only=False, map_location="cpu")["run"]["args"]
         a.init_from = Path(kept["init_from"]) if kept.get("init_from") else None
         a.freeze_encoder = bool(kept.get("freeze_encoder", False))
+        a.latent_noise = float(kept.get("latent_noise", 0.0))
     vae, params = make_vae(a)
     trained = decoder_parameters(vae) if a.freeze_encoder else list(vae.parameters())
     opt = torch.optim.AdamW(trained, lr=a.lr, weight_decay=0.0)
@@ -284,7 +299,8 @@ def main() -> None:
             g["lr"] = T.lr_at_step(st.step, st.total, a.lr, st.args.get("warmup", 500))
         mode = np_rng.choice(["full", "partial_half", "partial_T"], p=[0.5, 0.35, 0.15])
         batch = make_batch(data.cat, cursor.take(a.batch), np_rng, mode, a.n_sup, pc, T_)
-        loss, rec, kl, sign = forward_loss(vae, batch, a.kl_weight, True, a.bf16)
+        sigma = torch.rand(a.batch) * (a.latent_noise / params["scale_factor"]) if a.latent_noise > 0 else None
+        loss, rec, kl, sign = forward_loss(vae, batch, a.kl_weight, True, a.bf16, sigma)
         T.optimizer_step(opt, loss, vae.parameters())
         st.step += 1
         ema = T.running_mean(ema, rec.item())
@@ -294,10 +310,11 @@ def main() -> None:
         if st.step % a.val_every == 0 or st.step == st.total:
             entry = {"step": st.step, "wall_s": round(timer.elapsed(), 1), "train": ema}
             if len(val):
-                v = validate(vae, val, a.val_shapes, pc, T_, a.bf16)
-                entry.update(val=v["full"], **{f"val_{k}": x for k, x in v.items()})
-                if v["full"] < st.best_val:
-                    st.best_val, st.best_step = v["full"], st.step
+                v = validate(vae, val, a.val_shapes, pc, T_, a.bf16, a.latent_noise / 2 / params["scale_factor"])
+                picked = v["full_noised"] if a.latent_noise > 0 else v["full"]
+                entry.update(val=picked, **{f"val_{k}": x for k, x in v.items()})
+                if picked < st.best_val:
+                    st.best_val, st.best_step = picked, st.step
                     std = latent_std(vae, data, pc, T_, a.bf16)
                     # a frozen encoder keeps the latent space, and with it the scale its DiT was trained at
                     scale = params["scale_factor"] if a.freeze_encoder else 1.0 / std
