@@ -543,8 +543,9 @@ def test_a_decoder_finetune_keeps_the_latent_space_and_ships_under_the_same_dit(
     best = torch.load(export / "best.pt", weights_only=False)
     assert best["params"]["scale_factor"] == 0.5 and best["meta"]["freeze_encoder"]
 
-    ship = load_tool("ship_tiny")
-    out = ship.ship_decoder_finetune(export / "best.pt", base, tmp_path / "shipped")
+    out = tmp_path / "shipped"  # through the command line: --base names the shipped folder it was tuned from
+    subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-vae", str(export / "best.pt"), str(out),
+                    "--base", str(base)], check=True, capture_output=True, env=env)
     after = from_pretrained(out)
     assert all(torch.equal(v, before.dit.state_dict()[k]) for k, v in after.dit.state_dict().items())
     assert all(torch.equal(v, best["state_dict"][k]) for k, v in after.vae.state_dict().items())
@@ -555,7 +556,7 @@ def test_a_decoder_finetune_keeps_the_latent_space_and_ships_under_the_same_dit(
     moved = dict(best, state_dict={k: (v + 1 if k.startswith("pre_kl.") else v) for k, v in best["state_dict"].items()})
     torch.save(moved, tmp_path / "moved.pt")
     with pytest.raises(SystemExit, match="encoder"):
-        ship.ship_decoder_finetune(tmp_path / "moved.pt", base, tmp_path / "refused")
+        load_tool("ship_tiny").ship_decoder_finetune(tmp_path / "moved.pt", base, tmp_path / "refused")
 
 
 def test_latent_noise_perturbs_the_decoded_latent_by_its_own_std_per_shape():
@@ -606,6 +607,10 @@ def test_decoder_finetune_tools_refuse_bad_input_in_one_line_with_nothing_writte
     res = subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-vae", str(not_vae), str(out)],
                          capture_output=True, text=True, env=env)
     assert res.returncode == 2 and "not a tools/train_vae_v2.py export" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not out.exists()
+    res = subprocess.run([sys.executable, str(TOOLS / "ship_tiny.py"), "shape-vae", str(not_vae), str(out),
+                          "--base", str(tmp_path / "no_base")], capture_output=True, text=True, env=env)
+    assert res.returncode == 2 and "usage" in res.stderr and "--base DIR" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and not out.exists()
 
 

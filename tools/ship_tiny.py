@@ -11,7 +11,8 @@ holds the same plus the eval figures written by tools/eval_tiny.py.
 `ship_shape_v2()` writes the v2 pair (tools/train_vae_v2.py and tools/train_dit_v2.py best exports).
 Usage: python tools/ship_tiny.py [shape|vggt|all]
        python tools/ship_tiny.py shape-v2 runs/vae_v2-m/best.pt runs/dit_v2-m/best.pt [OUT] [--set guidance=3 ...]
-       python tools/ship_tiny.py shape-vae runs/vae_v1-dec-world/best.pt [OUT]   (decoder fine-tune, DiT kept)
+       python tools/ship_tiny.py shape-vae runs/vae_v1-dec-world/best.pt [OUT] [--base DIR]   (decoder fine-tune,
+                                                                         DIR's DiT kept; default the package's)
        python tools/ship_tiny.py shape-dit runs/dit_v1-world/ema_final.pt [OUT]  (DiT fine-tune, VAE kept)
 """
 
@@ -382,13 +383,19 @@ if __name__ == "__main__":
     finetunes = {"shape-vae": (ship_decoder_finetune, "VAE_BEST", "a train_vae_v2.py --freeze-encoder best.pt file"),
                  "shape-dit": (ship_dit_finetune, "DIT_BEST", "a train_dit_v2.py --init-from best.pt or "
                                                                "export_dit_ema.py file")}
-    if what in finetunes:  # ship_tiny.py shape-vae|shape-dit EXPORT [OUT]: one network fine-tuned, the rest shipped
+    if what in finetunes:  # ship_tiny.py shape-vae|shape-dit EXPORT [OUT] [--base DIR]: one network fine-tuned
         ship_one, arg, what_file = finetunes[what]
-        if len(sys.argv) not in (3, 4) or not Path(sys.argv[2]).is_file():
-            print(f"usage: ship_tiny.py {what} {arg} [OUT]  ({arg}: {what_file})", file=sys.stderr)
+        argv, base = list(sys.argv), SHAPE_DIR  # --base: the shape folder whose other networks are kept
+        if "--base" in argv:
+            i = argv.index("--base")
+            base = Path(argv[i + 1]) if i + 1 < len(argv) else None
+            del argv[i:i + 2]
+        if len(argv) not in (3, 4) or not Path(argv[2]).is_file() or base is None or not Path(base).is_dir():
+            print(f"usage: ship_tiny.py {what} {arg} [OUT] [--base DIR]  ({arg}: {what_file}; DIR: the shipped "
+                  "shape folder it was fine-tuned from, default the package's)", file=sys.stderr)
             sys.exit(2)
         try:
-            ship_one(Path(sys.argv[2]), SHAPE_DIR, Path(sys.argv[3]) if len(sys.argv) == 4 else SHAPE_DIR)
+            ship_one(Path(argv[2]), Path(base), Path(argv[3]) if len(argv) == 4 else SHAPE_DIR)
         except SystemExit as e:  # a refused export: one line, exit 2, nothing written (it is checked before writing)
             print(f"ship_tiny.py {what}: {e}", file=sys.stderr)
             sys.exit(2)
