@@ -282,3 +282,21 @@ def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
     assert r.exit_code == 2, r.output
     err = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(err) == 1 and message in err[0], r.stderr
+
+
+def test_bench_e2e_seeds_are_parsed_before_the_reconstruct_options_and_averaged():
+    """tools/bench_e2e.py: `--seeds 0,3,6 -- EXTRA` gives the seeds and EXTRA; bad lists are ValueErrors (one line,
+    exit 2 in the script); the summary averages mean F, the minima and CD over the seeds."""
+    from conftest import load_tool
+
+    e2e = load_tool("bench_e2e")
+    assert e2e.split_args([]) == (None, [])
+    assert e2e.split_args(["--", "--weights", "W"]) == (None, ["--weights", "W"])
+    assert e2e.split_args(["--no-hull-clip"]) == (None, ["--no-hull-clip"])  # the old form: EXTRA without `--`
+    assert e2e.split_args(["--seeds", "0,3,6", "--", "--weights", "W"]) == ([0, 3, 6], ["--weights", "W"])
+    for bad in (["--seeds"], ["--seeds", "0,x"], ["--seeds", ","], ["--seeds", "0", "--weights", "W"]):
+        with pytest.raises(ValueError):
+            e2e.split_args(bad)
+    line = e2e.seeds_summary({0: (0.9, 0.8, 0.05), 3: (0.7, 0.4, 0.07)})
+    assert line.startswith("over seeds 0,3:") and "mean F 0.800" in line and "min F 0.600" in line
+    assert "lowest 0.400" in line and "mean CD 0.0600" in line
