@@ -601,6 +601,10 @@ def test_decoder_finetune_tools_refuse_bad_input_in_one_line_with_nothing_writte
                           "--run", str(run), "--export", str(export)], capture_output=True, text=True, env=env)
     assert res.returncode == 2 and "--init-from" in res.stderr and "Traceback" not in res.stderr
     assert not run.exists() and not export.exists()
+    res = subprocess.run([sys.executable, str(TOOLS / "train_vae_v2.py"), "--size", "xs", "--latent-noise", "0.2",
+                          "--run", str(run), "--export", str(export)], capture_output=True, text=True, env=env)
+    assert res.returncode == 2 and "--latent-noise needs" in res.stderr and "Traceback" not in res.stderr
+    assert not run.exists() and not export.exists()
     not_vae = tmp_path / "dit.pt"
     torch.save({"dit": {}, "meta": {}}, not_vae)
     out = tmp_path / "shipped"

@@ -242,6 +242,9 @@ def main() -> None:
                     help="train the decoder side only (post_kl, transformer, geo_decoder): the latent space, hence "
                          "any DiT trained on it and the scale_factor, stays as it was (the run keeps it)")
     a = ap.parse_args()
+    if a.latent_noise > 0 and not (a.freeze_encoder and a.init_from is not None):
+        # its units are a shipped DiT's, and a trained encoder would just grow its latents past the noise
+        ap.error("--latent-noise needs --init-from WEIGHTS --freeze-encoder (a decoder for that folder's DiT)")
     if a.init_from is not None:  # checked before any work: a missing or wrong folder is one line, exit 2
         from rpg_cli.errors import WeightsError
         from rpg_cli.models.hunyuan.loader import from_pretrained
