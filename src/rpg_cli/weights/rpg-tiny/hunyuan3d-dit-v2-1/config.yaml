@@ -23,13 +23,7 @@ model:
 vae:
   target: hy3dshape.models.autoencoders.ShapeVAE
   params:
-    num_latents: 128
     embed_dim: 16
-    width: 64
-    heads: 4
-    num_decoder_layers: 2
-    num_encoder_layers: 1
-    pc_size: 1024
     pc_sharpedge_size: 0
     point_feats: 4
     downsample_ratio: 8
@@ -42,8 +36,14 @@ vae:
     qk_norm: true
     label_type: binary
     drop_path_rate: 0.0
-    scale_factor: 0.6468588595813458
+    scale_factor: 0.8269620564507583
     use_ln_post: true
+    num_encoder_layers: 1
+    num_latents: 128
+    width: 64
+    heads: 4
+    num_decoder_layers: 2
+    pc_size: 1024
 conditioner:
   target: hy3dshape.models.conditioner.SingleImageEncoder
   params:
@@ -80,22 +80,20 @@ image_processor:
     size: 112
     border_ratio: 0.15
 rpg:
-  cpu_dtype: bf16  # --dtype auto on a native-bf16 CPU (tools/bench_dtype.py: same CD/F as fp32, decoding 1.35x faster)
-  guidance: 1.0  # recommended CFG scale for rpg-tiny (the world fine-tune, rpg bench examples: w = 1 interp 0.045 / 0.91 and random 0.050 / 0.87 against w = 2 0.049 / 0.89 and 0.058 / 0.82; v1, tools/bench_guidance.py: w = 1 beats 2 and 5)
-  candidates: 3  # samples chosen among by their silhouettes (the world fine-tune, rpg bench examples --candidates 3 against 1: interp CD 0.048 -> 0.045, random 0.052 -> 0.050; v1: examples interp 0.051 -> 0.049, real 0.156 -> 0.139, 25 test renders 0.084 -> 0.082)
+  guidance: 1  # recommended CFG scale (tools/bench_e2e.py --seeds 0,3,6, mean F / min F / CD: w = 1 0.841 / 0.645 / 0.0618 against w = 2 0.827 / 0.595 / 0.0577; rpg bench examples interp w = 1 0.048 / 0.89 against 0.053 / 0.86)
+  candidates: 3  # samples chosen among by their silhouettes (v1 and its world fine-tune: rpg bench examples --candidates 3 against 1, interp CD 0.051 -> 0.049 and 0.048 -> 0.045)
   decode_band: null  # hierarchical decoding refines where the sign changes (tools/bench_vae.py --band none: half the queries of band 0.5, |dCD| < 1e-3)
+  cpu_dtype: fp32  # measured on a CPU without native bf16 (2-core EPYC Zen 1): a 8192x512 @ 512x512 matmul runs 104 GFLOPS in fp32 and 1.2 in bf16; rerun tools/bench_dtype.py on an AMX-BF16 CPU before changing
   multiview: true
   max_views: 4
   image_size: 112
   sdf_target: clamp(10 * sdf, -1, 1), positive inside
   dit_trained: true
   training:
-    corpus: rpg_cli.corpus
-    train_split: train
-    val_split: val
-    test_split_never_trained: test
-    category_rule: LEGACY_CATEGORIES[seed % len(LEGACY_CATEGORIES)]
-    categories:
+    generation: v2
+    corpus: rpg_cli.corpus (shape world)
+    data: tools/make_world_data.py plan.json
+    families:
     - chair
     - stool
     - table
@@ -110,101 +108,88 @@ rpg:
     - car
     - airplane
     - sofa
+    - box
+    - ellipsoid
+    - cylinder
+    - cone
+    - capsule
+    - torus
+    - prism
+    - wedge
+    - plate
+    - folded_plate
+    - curved_plate
+    - dome
+    - framed_panel
+    - perforated_sheet
+    - pole
+    - wireframe
+    - tripod
+    - lattice
+    - revolved
+    - spring
+    - knot
+    - pipe
+    - letters
+    - gear
+    - logo
+    - outline
+    - fish
+    - whale
+    - quadruped
+    - bird
+    - insect
+    - snake
+    - figure
+    - plush
+    - plant
+    - tree
+    - fruit
+    - mushroom
+    - assembly_union
+    - assembly_mixed
+    - glass_shell
+    train_split: train
+    val_split: val
+    test_split_never_trained: test
     vae:
-      steps: 9007
-      decoder_only_finetune_steps: 5289
-      wall_s: 3360.5
-      final_l1_ema: 0.16003
-      shapes: 320
-      latent_std: 1.54593
-      loss: L1 to clamp(10 sdf, -1, 1) + 1e-5 KL; half full clouds, half 1-4-view
-        partial clouds
+      trainer: tools/train_vae_v2.py
+      size: xs
+      steps: 8000
+      wall_s: 3180.1
+      shapes: 1500
+      val_l1:
+        full: 0.10762
+        full_sign: 0.84053
+        partial_half: 0.20265
+        partial_half_sign: 0.77781
+      latent_std: 1.20925
+      bf16_autocast: false
+      loss: L1 to clamp(10 sdf, -1, 1) + 1e-5 KL; full and 1-4-view partial clouds;
+        half near-surface, half uniform volume supervision
     dit:
-      steps: 6691
-      wall_s: 8701.0
-      final_mse_ema: 0.56031
-      shapes: 240
+      trainer: tools/train_dit_v2.py
+      size: rpg-tiny (hidden 128, depth 5)
+      steps: 29000
+      wall_s: 14167.9
+      rows_per_epoch: 6274
+      val_mse: 0.85028
       views_per_sample: 1-4
       cond_dropout: 0.1
-      finetune:
-        trainer: tools/train_dit_v2.py --init-from
-        init_from: src/rpg_cli/weights/rpg-tiny
-        data: tools/make_world_data.py (shape world) train split, --views --appearance
-          renders
-        families:
-        - chair
-        - stool
-        - table
-        - bench
-        - shelf
-        - mug
-        - bowl
-        - vase
-        - bottle
-        - lamp
-        - rocket
-        - car
-        - airplane
-        - sofa
-        - box
-        - ellipsoid
-        - cylinder
-        - cone
-        - capsule
-        - torus
-        - prism
-        - wedge
-        - plate
-        - folded_plate
-        - curved_plate
-        - dome
-        - framed_panel
-        - perforated_sheet
-        - pole
-        - wireframe
-        - tripod
-        - lattice
-        - revolved
-        - spring
-        - knot
-        - pipe
-        - letters
-        - gear
-        - logo
-        - outline
-        - fish
-        - whale
-        - quadruped
-        - bird
-        - insect
-        - snake
-        - figure
-        - plush
-        - plant
-        - tree
-        - fruit
-        - mushroom
-        - assembly_union
-        - assembly_mixed
-        - glass_shell
-        rows_per_epoch: 1892
-        steps: 10000
-        wall_s: 5060.5
-        weights: ema
-        val_mse: 0.54253
-        views_per_sample: 1-4
-        cond_dropout: 0.1
-        latents_from: best.pt (1af33fbb5620; encoder equal to the shipped VAE's)
-        recipe:
-          batch: 16
-          t_sampling: uniform
-          t_logit_mean: 0.0
-          t_logit_std: 1.0
-          pair_tokens: false
-          half_tokens: 0.0
-          family_repeat:
-            legacy: 2
-    renders: 'tools/make_tiny_data.py views: 6 per shape, directions uniform on the
-      sphere, look-at the origin, focal chosen so the object spans 85 % of the 112
-      px image about the centre (principal point centred), z-buffer splatting of 80k
-      surface samples, Lambert shading of the corpus part colours on white'
+      bf16_autocast: false
+      vae_tag: a3888364e0f0
+      val_step: 29000
+      init_from: src/rpg_cli/weights/rpg-tiny
+      new_latent_space: true
+      recipe:
+        batch: 16
+        t_sampling: uniform
+        t_logit_mean: 0.0
+        t_logit_std: 1.0
+        pair_tokens: false
+        half_tokens: 0.0
+        family_repeat:
+          legacy: 2
+    renders: 'tools/make_world_data.py --views --appearance: bench camera protocol,
+      seeded appearance, 112 px object crops; DINO inputs by the pipeline''s preprocess_image
+      (mask = depth > 0)'
