@@ -100,20 +100,33 @@ def test_vggt_config_and_outputs(vggt_model):
     assert (out["depth_conf"] >= 1).all()  # 1 + exp(x): exactly 1.0 in float32 where x is very negative
 
 
-def test_vae_reconstructs_a_test_split_shape(shape_model):
-    vae = shape_model.vae
-    seed = split_seeds("test")[3]
-    shape = make_shape("sofa", seed)  # a legacy category rpg-tiny v1 was trained on
-    v, f = shape.mesh(64)
+def _vae_round_trip_cd(vae, v: torch.Tensor, f: torch.Tensor, resolution: int = 40) -> float:
+    """CD-L1 between a mesh and the shipped VAE's decoding of its surface cloud (dense grid, no alignment)."""
     pts, nrm = sample_mesh_surface(v, f, vae.config.pc_size, seed=0)
     rows = torch.cat([pts, nrm, torch.zeros(pts.shape[0], 1)], 1)[None]
     q = rows[:, farthest_point_sample(pts, vae.config.num_latents, start=0)]
     with torch.no_grad():
         z = vae.encode(rows, q)
         tokens = vae.decode(z)
-    vol = decode_dense(vae.sdf_fn(tokens), resolution=40, bounds=1.01)
+    vol = decode_dense(vae.sdf_fn(tokens), resolution=resolution, bounds=1.01)
     mv, mf = extract_mesh(vol.grid, bounds=1.01)
     pred, _ = sample_surface(mv.numpy(), mf.numpy(), n=5000, seed=0)
     gt, _ = sample_surface(v.numpy(), f.numpy(), n=5000, seed=1)
-    cd = chamfer_l1(pred, gt)
+    return float(chamfer_l1(pred, gt))
+
+
+def test_vae_reconstructs_a_test_split_shape(shape_model):
+    seed = split_seeds("test")[3]
+    v, f = make_shape("sofa", seed).mesh(64)  # a legacy category rpg-tiny v1 was trained on
+    cd = _vae_round_trip_cd(shape_model.vae, v, f)
+    assert np.isfinite(cd) and cd < 0.08, cd
+
+
+def test_vae_reconstructs_the_cube_that_fills_the_canonical_cube(shape_model):
+    # the basic solid v1's VAE could not represent (tools/bench_vae.py at octree 256: v1 0.203, v2-xs 0.035): its
+    # faces lie on the cube's, 0.01 inside the decoding bounds. Here, at 40^3: v2-xs 0.054, v1 0.230.
+    corners = torch.tensor([[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)])
+    quads = ((0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3))  # outward normals
+    faces = torch.tensor([tri for a, b, c, d in quads for tri in ((a, b, c), (a, c, d))])
+    cd = _vae_round_trip_cd(shape_model.vae, corners, faces)
     assert np.isfinite(cd) and cd < 0.08, cd
