@@ -300,3 +300,23 @@ def test_bench_e2e_seeds_are_parsed_before_the_reconstruct_options_and_averaged(
     line = e2e.seeds_summary({0: (0.9, 0.8, 0.05), 3: (0.7, 0.4, 0.07)})
     assert line.startswith("over seeds 0,3:") and "mean F 0.800" in line and "min F 0.600" in line
     assert "lowest 0.400" in line and "mean CD 0.0600" in line
+
+
+def test_bench_invert_cloud_takes_only_complete_objects_and_refuses_a_folder_without_them(tmp_path, capsys):
+    """tools/bench_invert_cloud.py scores the objects that have both a surface.npz and a render_cond/mesh.ply (in name
+    order, the real dataset's three included); a folder with none, or two folders, is one line and exit 2."""
+    from conftest import load_tool
+
+    tool = load_tool("bench_invert_cloud")
+    for name, files in {"b": ("surface.npz", "render_cond/mesh.ply"), "a": ("surface.npz", "render_cond/mesh.ply"),
+                        "only_cloud": ("surface.npz",), "only_mesh": ("render_cond/mesh.ply",)}.items():
+        for f in files:
+            (tmp_path / "ds" / name / f).parent.mkdir(parents=True, exist_ok=True)
+            (tmp_path / "ds" / name / f).write_bytes(b"")
+    assert [p.name for p in tool.dataset_objects(tmp_path / "ds")] == ["a", "b"]
+    assert [p.name for p in tool.dataset_objects(REAL)] == sorted(p.name for p in REAL.iterdir() if p.is_dir())
+    (tmp_path / "empty").mkdir()
+    for argv in ([str(tmp_path / "empty")], [str(tmp_path / "nope")], [str(tmp_path / "ds"), str(tmp_path / "ds")]):
+        assert tool.main(argv) == 2
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(err) == 1 and err[0].startswith("error:"), err
