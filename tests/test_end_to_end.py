@@ -44,12 +44,13 @@ def test_reconstructions_are_close_to_the_ground_truth(metrics):
     # `--mask-refine none` (its point map): car 0.87, chair 0.51, lamp 0.67, vase 0.98 (mean 0.76, CD 0.083).
     # Those were v1's DiT. With the DiT fine-tuned on the shape world (`checkpoints/dit_v1-world`, v1's VAE kept):
     # car 0.92, chair 0.93, lamp 0.86, vase 0.93 (mean 0.91, CD 0.047; `python tools/bench_e2e.py`), hence the bars.
-    # The shipped v2-xs pair (its own VAE and DiT, trained on the shape world): car 0.87, chair 0.81, lamp 0.88,
-    # vase 0.98 (mean 0.886, CD 0.049); over seeds 0 / 3 / 6 mean F 0.841 against the old pair's 0.812
-    # (`python tools/bench_e2e.py --seeds 0,3,6`), so the bars stay: seed 0's chair leaves 0.013 of margin.
+    # The shipped v2-xs pair (its own VAE and DiT, trained on the shape world; DiT EMA at 35,298 steps): car 0.90,
+    # chair 0.83, lamp 0.89, vase 0.98 (mean 0.898, CD 0.047); over seeds 0 / 3 / 6 mean F 0.849 against the old
+    # pair's 0.812 (`python tools/bench_e2e.py --seeds 0,3,6`). Hence mean F 0.87 -> 0.88 and CD 0.054 -> 0.053; the
+    # minimum stays 0.80: one object swings most with its sample (the chair 0.83 / 0.38 / 0.79 at seeds 0 / 3 / 6).
     # A blob or a mis-wired stage (e.g. guidance 5, cameras in the wrong frame) scores F ≈ 0.3-0.5.
     f = {k: m["fscore"] for k, m in metrics.items()}
     cd = {k: m["chamfer_l1"] for k, m in metrics.items()}
-    assert sum(f.values()) / len(f) >= 0.87, f
+    assert sum(f.values()) / len(f) >= 0.88, f
     assert min(f.values()) >= 0.80, f
-    assert sum(cd.values()) / len(cd) < 0.054, cd
+    assert sum(cd.values()) / len(cd) < 0.053, cd

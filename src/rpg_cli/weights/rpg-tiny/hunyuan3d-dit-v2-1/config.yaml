@@ -80,8 +80,8 @@ image_processor:
     size: 112
     border_ratio: 0.15
 rpg:
-  guidance: 1  # recommended CFG scale (tools/bench_e2e.py --seeds 0,3,6, mean F / min F / CD: w = 1 0.841 / 0.645 / 0.0618 against w = 2 0.827 / 0.595 / 0.0577; rpg bench examples interp w = 1 0.048 / 0.89 against 0.053 / 0.86)
-  candidates: 3  # samples chosen among by their silhouettes (v1 and its world fine-tune: rpg bench examples --candidates 3 against 1, interp CD 0.051 -> 0.049 and 0.048 -> 0.045)
+  guidance: 1  # recommended CFG scale (the 29,000-step EMA, tools/bench_e2e.py --seeds 0,3,6, mean F / min F / CD: w = 1 0.841 / 0.645 / 0.0618 against w = 2 0.827 / 0.595 / 0.0577; rpg bench examples interp w = 1 0.048 / 0.89 against 0.053 / 0.86)
+  candidates: 3  # samples chosen among by their silhouettes (tools/bench_e2e.py --seeds 0,5,10 [-- --candidates 5]: 3 give 0.879 / 0.730 / 0.0519, 5 give 0.886 / 0.730 / 0.0503, one seed of three better, for 2 more samples per run)
   decode_band: null  # hierarchical decoding refines where the sign changes (tools/bench_vae.py --band none: half the queries of band 0.5, |dCD| < 1e-3)
   cpu_dtype: fp32  # measured on a CPU without native bf16 (2-core EPYC Zen 1): a 8192x512 @ 512x512 matmul runs 104 GFLOPS in fp32 and 1.2 in bf16; rerun tools/bench_dtype.py on an AMX-BF16 CPU before changing
   multiview: true
@@ -170,15 +170,15 @@ rpg:
     dit:
       trainer: tools/train_dit_v2.py
       size: rpg-tiny (hidden 128, depth 5)
-      steps: 29000
-      wall_s: 14167.9
+      steps: 35298
+      wall_s: 17767.9
       rows_per_epoch: 6274
-      val_mse: 0.85028
+      val_mse: 0.84726
       views_per_sample: 1-4
       cond_dropout: 0.1
       bf16_autocast: false
       vae_tag: a3888364e0f0
-      val_step: 29000
+      val_step: 35000
       init_from: src/rpg_cli/weights/rpg-tiny
       new_latent_space: true
       recipe:
