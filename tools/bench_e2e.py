@@ -28,7 +28,7 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 OBJECTS = ("car_200003", "chair_200001", "lamp_200004", "vase_200002")  # as tests/test_end_to_end.py
 
 
-def _one_line(text: str) -> str:
+def cli_message(text: str) -> str:
     """The CLI's message (a rich box) on one line."""
     return " ".join(w for w in text.replace("Error", " ").split() if w.strip("╭─╮│╰╯"))
 
@@ -86,11 +86,11 @@ def run_once(extra: list[str]) -> tuple[float, float, float] | None:
             res = runner.invoke(app, ["reconstruct", str(rc), "-o", str(out), "--steps", "10",
                                       "--octree-resolution", "64", "--json", *extra])
             if res.exit_code != 0:
-                print(f"error: {name}: reconstruct exited {res.exit_code}: {_one_line(res.output)}", file=sys.stderr)
+                print(f"error: {name}: reconstruct exited {res.exit_code}: {cli_message(res.output)}", file=sys.stderr)
                 return None
             ev = runner.invoke(app, ["eval", str(out), str(rc / "mesh.ply"), "--samples", "20000", "--json"])
             if ev.exit_code != 0:
-                print(f"error: {name}: eval exited {ev.exit_code}: {_one_line(ev.output)}", file=sys.stderr)
+                print(f"error: {name}: eval exited {ev.exit_code}: {cli_message(ev.output)}", file=sys.stderr)
                 return None
             m = json.loads(ev.stdout)
             f[name], cd[name] = m["fscore"], m["chamfer_l1"]

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from typer.testing import CliRunner
 
+from bench_e2e import cli_message
 from rpg_cli.cli.app import app
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,10 +30,6 @@ def dataset_objects(dataset: Path) -> list[Path]:
                   if (p / "surface.npz").is_file() and (p / "render_cond" / "mesh.ply").is_file())
 
 
-def _one_line(text: str) -> str:
-    return " ".join(w for w in text.replace("Error", " ").split() if w.strip("╭─╮│╰╯"))
-
-
 def run(dataset: Path, extra: list[str]) -> dict[str, tuple[float, float]] | None:
     """{object: (CD-L1, F@0.1)}; None (after a one-line message) when a command fails."""
     runner = CliRunner()
@@ -43,11 +40,11 @@ def run(dataset: Path, extra: list[str]) -> dict[str, tuple[float, float]] | Non
             res = runner.invoke(app, ["invert", str(obj / "surface.npz"), "--normalize", "--init", "inv",
                                       "-o", str(z), "--mesh", str(mesh), "--json", *extra])
             if res.exit_code != 0:
-                print(f"error: {obj.name}: invert exited {res.exit_code}: {_one_line(res.output)}", file=sys.stderr)
+                print(f"error: {obj.name}: invert exited {res.exit_code}: {cli_message(res.output)}", file=sys.stderr)
                 return None
             ev = runner.invoke(app, ["eval", str(mesh), str(obj / "render_cond" / "mesh.ply"), "--json"])
             if ev.exit_code != 0:
-                print(f"error: {obj.name}: eval exited {ev.exit_code}: {_one_line(ev.output)}", file=sys.stderr)
+                print(f"error: {obj.name}: eval exited {ev.exit_code}: {cli_message(ev.output)}", file=sys.stderr)
                 return None
             m = json.loads(ev.stdout)
             scores[obj.name] = (m["chamfer_l1"], m["fscore"])
