@@ -228,12 +228,15 @@ def test_trainer_runs_resumes_and_exports(tmp_path):
     assert "resumed at step 3" in log and torch.load(run / "ckpt.pt", weights_only=False)["run"]["step"] == 3
 
 
-def test_testset_is_fifty_test_shapes_across_families():
+def test_testset_is_two_rounds_of_fifty_test_shapes_across_families():
     ts = _tool("make_recon_testset")
     from rpg_cli.corpus import CATEGORIES, split_of
 
     fams = [f for f, _ in ts.TEST_SET]
-    assert len(ts.TEST_SET) == 50 and len(set(fams)) == 50 and set(fams) <= set(CATEGORIES)
+    assert len(ts.TEST_SET) == 100 and len(set(fams)) == 50 and set(fams) <= set(CATEGORIES)
+    assert len({s for _, s in ts.TEST_SET}) == 100  # every object its own shape
+    assert ts.TEST_SET[:50] == ts.FIRST_ROUND and ts.FIRST_ROUND[0] == ("chair", 200101)  # the 50 (and 25) unchanged
+    assert fams[:50] == fams[50:]  # the second round: the same families in the same order
     assert all(split_of(s) == "test" for _, s in ts.TEST_SET)
     assert not {s for _, s in ts.TEST_SET} & {200001, 200002, 200003, 200004}  # the shipped examples
 
