@@ -48,6 +48,8 @@ def test_reconstructions_are_close_to_the_ground_truth(metrics):
     # chair 0.83, lamp 0.89, vase 0.98 (mean 0.898, CD 0.047); over seeds 0 / 3 / 6 mean F 0.849 against the old
     # pair's 0.812 (`python tools/bench_e2e.py --seeds 0,3,6`). Hence mean F 0.87 -> 0.88 and CD 0.054 -> 0.053; the
     # minimum stays 0.80: one object swings most with its sample (the chair 0.83 / 0.38 / 0.79 at seeds 0 / 3 / 6).
+    # Its schedule completed (EMA at 37,000 steps, shipped): mean F 0.899, min F 0.832, CD 0.0469 at seed 0 (0.851 /
+    # 0.663 / 0.0599 over seeds 0 / 3 / 6): too close to the last to move the bars.
     # A blob or a mis-wired stage (e.g. guidance 5, cameras in the wrong frame) scores F ≈ 0.3-0.5.
     f = {k: m["fscore"] for k, m in metrics.items()}
     cd = {k: m["chamfer_l1"] for k, m in metrics.items()}

@@ -170,15 +170,15 @@ rpg:
     dit:
       trainer: tools/train_dit_v2.py
       size: rpg-tiny (hidden 128, depth 5)
-      steps: 35298
-      wall_s: 17767.9
+      steps: 37000
+      wall_s: 18449.5
       rows_per_epoch: 6274
-      val_mse: 0.84726
+      val_mse: 0.84646
       views_per_sample: 1-4
       cond_dropout: 0.1
       bf16_autocast: false
       vae_tag: a3888364e0f0
-      val_step: 35000
+      val_step: 37000
       init_from: src/rpg_cli/weights/rpg-tiny
       new_latent_space: true
       recipe:
