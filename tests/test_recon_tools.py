@@ -241,6 +241,15 @@ def test_testset_is_two_rounds_of_fifty_test_shapes_across_families():
     assert not {s for _, s in ts.TEST_SET} & {200001, 200002, 200003, 200004}  # the shipped examples
 
 
+@pytest.mark.parametrize("count", ["0", "101"])
+def test_testset_count_outside_the_set_is_a_usage_error_and_writes_nothing(tmp_path, count):
+    out = tmp_path / "ts"
+    r = subprocess.run([sys.executable, str(TOOLS / "make_recon_testset.py"), "--out", str(out), "--count", count],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--count: between 1 and 100" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists()
+
+
 def test_world_items_of_one_seed_get_their_own_cameras():
     """The world plan gives every family the same seeds; the cameras must still differ per item (the first
     world renders drew them from the seed alone: 28 camera rigs for 1,500 shapes)."""

@@ -63,12 +63,12 @@ def main() -> None:
                     help=f"render the first N of the {len(TEST_SET)} (default: the first round, {len(FIRST_ROUND)})")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
+    if not 1 <= a.count <= len(TEST_SET):
+        ap.error(f"--count: between 1 and {len(TEST_SET)}, got {a.count}")  # usage line, exit 2
     from rpg_cli.corpus import split_of
 
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
-    if not 1 <= a.count <= len(TEST_SET):
-        ap.error(f"--count: between 1 and {len(TEST_SET)}, got {a.count}")  # usage line, exit 2
     for family, seed in TEST_SET[: a.count]:
         assert split_of(seed) == "test", (family, seed)
         if (a.out / f"{family}_{seed}" / "render_cond" / "transforms.json").is_file():
