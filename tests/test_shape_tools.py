@@ -651,8 +651,10 @@ def test_a_dit_run_may_warm_start_from_a_shipped_pair_in_another_vaes_latent_spa
     assert best["meta"]["new_latent_space"] is True and best["meta"]["init_from"] == str(base)
     ship = load_tool("ship_tiny")
     m = from_pretrained(ship.ship_shape_v2(fresh, export / "best.pt", tmp_path / "shipped"))
-    dit_entry = m.rpg["training"]["dit"]
+    dit_entry, vae_entry = m.rpg["training"]["dit"], m.rpg["training"]["vae"]
     assert dit_entry["init_from"] == str(base) and dit_entry["new_latent_space"] is True
+    # the warm-started VAE's lineage too: where it began, and the architecture it kept (it has no --size)
+    assert vae_entry["init_from"] == str(base) and vae_entry["size"] == "rpg-tiny (width 32, 16 x 4 tokens)"
     assert not torch.equal(m.vae.state_dict()["pre_kl.weight"], before.vae.state_dict()["pre_kl.weight"])
     with pytest.raises(SystemExit, match="encodes unlike"):  # its DiT reads the fresh VAE's latents, not base's
         ship.ship_dit_finetune(export / "best.pt", base, tmp_path / "refused")

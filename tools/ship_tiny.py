@@ -142,7 +142,12 @@ def ship_shape_v2(vae_best: Path, dit_best: Path, out: Path = SHAPE_DIR, dtype: 
             "corpus": "rpg_cli.corpus (shape world)", "data": "tools/make_world_data.py plan.json",
             "families": plan.get("families"), "train_split": "train", "val_split": "val",
             "test_split_never_trained": "test",
-            "vae": {"trainer": "tools/train_vae_v2.py", "size": vm.get("size"), "steps": int(vm["step"]),
+            "vae": {"trainer": "tools/train_vae_v2.py",
+                    # a warm start keeps the architecture of the VAE it began from: that folder, not a --size
+                    "size": vm.get("size") or f"rpg-tiny (width {vx['params']['width']}, "
+                                              f"{vx['params']['num_latents']} x {vx['params']['embed_dim']} tokens)",
+                    **({"init_from": vm["init_from"]} if vm.get("init_from") else {}),
+                    "steps": int(vm["step"]),
                     "wall_s": round(float(vm["wall_s"]), 1), "shapes": int(vm["shapes"]),
                     "val_l1": {k: round(float(v), 5) for k, v in vm["val"].items()},
                     "latent_std": round(float(vm["latent_std"]), 5), "bf16_autocast": bool(vm.get("bf16", True)),
