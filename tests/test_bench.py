@@ -297,6 +297,9 @@ def test_bench_e2e_seeds_are_parsed_before_the_reconstruct_options_and_averaged(
     for bad in (["--seeds"], ["--seeds", "0,x"], ["--seeds", ","], ["--seeds", "0", "--weights", "W"]):
         with pytest.raises(ValueError):
             e2e.split_args(bad)
+    # `--help` before `--` is the tool's own (it once ran the benchmark with `--help` passed to reconstruct)
+    assert e2e.asks_for_help(["--help"]) and e2e.asks_for_help(["--seeds", "0", "-h"])
+    assert not e2e.asks_for_help(["--seeds", "0", "--", "--help"]) and not e2e.asks_for_help([])
     line = e2e.seeds_summary({0: (0.9, 0.8, 0.05), 3: (0.7, 0.4, 0.07)})
     assert line.startswith("over seeds 0,3:") and "mean F 0.800" in line and "min F 0.600" in line
     assert "lowest 0.400" in line and "mean CD 0.0600" in line
@@ -320,3 +323,4 @@ def test_bench_invert_cloud_takes_only_complete_objects_and_refuses_a_folder_wit
         assert tool.main(argv) == 2
         err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
         assert len(err) == 1 and err[0].startswith("error:"), err
+    assert tool.main(["--help"]) == 0 and "Usage:" in capsys.readouterr().out  # the usage, nothing run

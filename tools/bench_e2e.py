@@ -33,6 +33,12 @@ def cli_message(text: str) -> str:
     return " ".join(w for w in text.replace("Error", " ").split() if w.strip("╭─╮│╰╯"))
 
 
+def asks_for_help(argv: list[str]) -> bool:
+    """Whether `-h` / `--help` comes before `--` (after it, it is an EXTRA option and goes to the command)."""
+    head = argv[:argv.index("--")] if "--" in argv else argv
+    return bool({"-h", "--help"} & set(head))
+
+
 def split_args(argv: list[str]) -> tuple[list[int] | None, list[str]]:
     """`[--seeds 0,3,6] [-- EXTRA ...]` -> (seeds or None, EXTRA); ValueError on anything else before `--`."""
     seeds, rest = None, list(argv)
@@ -102,6 +108,9 @@ def run_once(extra: list[str]) -> tuple[float, float, float] | None:
 
 
 if __name__ == "__main__":
+    if asks_for_help(sys.argv[1:]):
+        print(__doc__)
+        sys.exit(0)
     try:
         seeds, extra = split_args(sys.argv[1:])
     except ValueError as e:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from typer.testing import CliRunner
 
-from bench_e2e import cli_message
+from bench_e2e import asks_for_help, cli_message
 from rpg_cli.cli.app import app
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,6 +53,9 @@ def run(dataset: Path, extra: list[str]) -> dict[str, tuple[float, float]] | Non
 
 
 def main(argv: list[str]) -> int:
+    if asks_for_help(argv):
+        print(__doc__)
+        return 0
     args, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
     if len(args) > 1:
         print(f"error: one dataset folder at most, got {' '.join(args)}", file=sys.stderr)
