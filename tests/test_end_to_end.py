@@ -50,9 +50,13 @@ def test_reconstructions_are_close_to_the_ground_truth(metrics):
     # minimum stays 0.80: one object swings most with its sample (the chair 0.83 / 0.38 / 0.79 at seeds 0 / 3 / 6).
     # Its schedule completed (EMA at 37,000 steps, shipped): mean F 0.899, min F 0.832, CD 0.0469 at seed 0 (0.851 /
     # 0.663 / 0.0599 over seeds 0 / 3 / 6): too close to the last to move the bars.
+    # The pair trained in vae_xs-world's latent space (DiT EMA at 16,000 steps, guidance 2): car 0.835, chair 0.917,
+    # lamp 0.958, vase 0.994 (mean 0.926, min 0.835, CD 0.041 at seed 0; over seeds 0 / 3 / 6
+    # 0.908 / 0.832 / 0.0459, lowest seed mean 0.884, lowest minimum 0.800). Hence mean F 0.88 -> 0.90 and CD 0.053 ->
+    # 0.048; the minimum stays 0.80.
     # A blob or a mis-wired stage (e.g. guidance 5, cameras in the wrong frame) scores F ≈ 0.3-0.5.
     f = {k: m["fscore"] for k, m in metrics.items()}
     cd = {k: m["chamfer_l1"] for k, m in metrics.items()}
-    assert sum(f.values()) / len(f) >= 0.88, f
+    assert sum(f.values()) / len(f) >= 0.90, f
     assert min(f.values()) >= 0.80, f
-    assert sum(cd.values()) / len(cd) < 0.053, cd
+    assert sum(cd.values()) / len(cd) < 0.048, cd

@@ -36,7 +36,7 @@ vae:
     qk_norm: true
     label_type: binary
     drop_path_rate: 0.0
-    scale_factor: 0.8269620564507583
+    scale_factor: 0.8032653799137309
     use_ln_post: true
     num_encoder_layers: 1
     num_latents: 128
@@ -80,10 +80,10 @@ image_processor:
     size: 112
     border_ratio: 0.15
 rpg:
-  guidance: 1  # recommended CFG scale (the 29,000-step EMA, tools/bench_e2e.py --seeds 0,3,6, mean F / min F / CD: w = 1 0.841 / 0.645 / 0.0618 against w = 2 0.827 / 0.595 / 0.0577; rpg bench examples interp w = 1 0.048 / 0.89 against 0.053 / 0.86)
-  candidates: 3  # samples chosen among by their silhouettes (tools/bench_e2e.py --seeds 0,5,10 [-- --candidates 5]: 3 give 0.879 / 0.730 / 0.0519, 5 give 0.886 / 0.730 / 0.0503, one seed of three better, for 2 more samples per run)
-  decode_band: null  # hierarchical decoding refines where the sign changes (tools/bench_vae.py --band none: half the queries of band 0.5, |dCD| < 1e-3)
-  cpu_dtype: fp32  # measured on a CPU without native bf16 (2-core EPYC Zen 1): a 8192x512 @ 512x512 matmul runs 104 GFLOPS in fp32 and 1.2 in bf16; rerun tools/bench_dtype.py on an AMX-BF16 CPU before changing
+  guidance: 2  # recommended CFG scale (the 16,000-step EMA in vae_xs-world's space, tools/bench_e2e.py --seeds 0,3,6, mean F / min F / CD: w = 2 0.908 / 0.832 / 0.0459 against w = 1 0.882 / 0.786 / 0.0521; rpg bench examples interp w = 2 0.039 / 0.928 against 0.050 / 0.894)
+  candidates: 3
+  decode_band: null
+  cpu_dtype: fp32
   multiview: true
   max_views: 4
   image_size: 112
@@ -154,31 +154,32 @@ rpg:
     test_split_never_trained: test
     vae:
       trainer: tools/train_vae_v2.py
-      size: xs
-      steps: 8000
-      wall_s: 3180.1
-      shapes: 1500
+      size: rpg-tiny (width 64, 128 x 16 tokens)
+      init_from: src/rpg_cli/weights/rpg-tiny
+      steps: 6000
+      wall_s: 2119.9
+      shapes: 5000
       val_l1:
-        full: 0.10762
-        full_sign: 0.84053
-        partial_half: 0.20265
-        partial_half_sign: 0.77781
-      latent_std: 1.20925
+        full: 0.08612
+        full_sign: 0.86322
+        partial_half: 0.16841
+        partial_half_sign: 0.80805
+      latent_std: 1.24492
       bf16_autocast: false
       loss: L1 to clamp(10 sdf, -1, 1) + 1e-5 KL; full and 1-4-view partial clouds;
         half near-surface, half uniform volume supervision
     dit:
       trainer: tools/train_dit_v2.py
       size: rpg-tiny (hidden 128, depth 5)
-      steps: 37000
-      wall_s: 18449.5
+      steps: 16000
+      wall_s: 7781.9
       rows_per_epoch: 6274
-      val_mse: 0.84646
+      val_mse: 0.81765
       views_per_sample: 1-4
       cond_dropout: 0.1
       bf16_autocast: false
-      vae_tag: a3888364e0f0
-      val_step: 37000
+      vae_tag: 722c1ccc8a2e
+      val_step: 16000
       init_from: src/rpg_cli/weights/rpg-tiny
       new_latent_space: true
       recipe:
