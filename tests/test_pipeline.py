@@ -270,6 +270,13 @@ def test_hull_mode_solves_the_cameras_from_the_masks_and_takes_the_hulls_points(
     keep = silhouette_keep(pts, torch.from_numpy(np.asarray(art["view_index"])), masks, w2c,
                            torch.from_numpy(np.asarray(art["intrinsics"])), margin_px=2.5)
     assert float(keep.float().mean()) > 0.99
+    # the search ran on the same masks cut 4x finer (SILHOUETTE_SCALE), and the cameras came back in the
+    # reconstruction input's pixels: the recon masks are those fine masks pooled, and the hull's points
+    # project inside them (above)
+    fine = torch.from_numpy(np.asarray(res.artifacts["segment"]["silhouette_masks"], bool))
+    assert fine.shape == (masks.shape[0], 4 * masks.shape[1], 4 * masks.shape[2])
+    pooled = torch.nn.functional.avg_pool2d(fine[:, None].float(), 4)[:, 0] > 0.5
+    assert float((pooled == masks).float().mean()) > 0.98
     again = run_pipeline(replace(base, mask_refine="hull"), tmp_path / "w2", until="reconstruct")
     assert np.array_equal(np.asarray(again.artifacts["reconstruct"]["points"]), np.asarray(art["points"]))
     assert computed(run_pipeline(replace(base, mask_refine="hull"), wd, until="reconstruct")) == []

@@ -11,6 +11,7 @@ import torch
 from rpg_cli.errors import InputError
 from rpg_cli.geometry.silhouette_poses import (
     axis_aligning_yaw,
+    azimuth_flips,
     camera_coherence_cost,
     coherence_cost,
     elevation_prior_nll,
@@ -40,21 +41,23 @@ AZ = torch.tensor([0.0, 100.0, -130.0, 160.0], dtype=torch.float64).deg2rad()
 EL = torch.tensor([15.0, 40.0, 50.0, 25.0], dtype=torch.float64).deg2rad()
 
 
-def intrinsics(v: int) -> torch.Tensor:
-    return torch.tensor([[F, 0, SIZE / 2], [0, F, SIZE / 2], [0, 0, 1]], dtype=torch.float64).repeat(v, 1, 1)
+def intrinsics(v: int, scale: int = 1) -> torch.Tensor:
+    """The scene's intrinsics for masks of `scale`·SIZE pixels (the same cameras)."""
+    f, c = F * scale, SIZE * scale / 2
+    return torch.tensor([[f, 0, c], [0, f, c], [0, 0, 1]], dtype=torch.float64).repeat(v, 1, 1)
 
 
-def render(w2c: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def render(w2c: torch.Tensor, K: torch.Tensor, size: int = SIZE) -> tuple[torch.Tensor, torch.Tensor]:
     """-> masks [V, H, W] bool, depth (camera z of the first hit) [V, H, W] (inf where missed)."""
     V = w2c.shape[0]
-    vv, uu = torch.meshgrid(torch.arange(SIZE, dtype=torch.float64) + 0.5,
-                            torch.arange(SIZE, dtype=torch.float64) + 0.5, indexing="ij")
+    vv, uu = torch.meshgrid(torch.arange(size, dtype=torch.float64) + 0.5,
+                            torch.arange(size, dtype=torch.float64) + 0.5, indexing="ij")
     masks, depths = [], []
     for v in range(V):
         R, t = w2c[v, :3, :3], w2c[v, :3, 3]
         c = -R.T @ t
         d = torch.stack([(uu - K[v, 0, 2]) / K[v, 0, 0], (vv - K[v, 1, 2]) / K[v, 1, 1], torch.ones_like(uu)], -1) @ R
-        best = torch.full((SIZE, SIZE), math.inf, dtype=torch.float64)
+        best = torch.full((size, size), math.inf, dtype=torch.float64)
         for lo, hi in BOXES:
             with torch.no_grad():
                 t1, t2 = (lo - c) / d, (hi - c) / d
@@ -139,6 +142,60 @@ def test_true_cameras_are_coherent_and_wrong_ones_are_not(scene):
     assert bool((coh[1:] > 4 * coh[0]).all())
 
 
+def test_finer_masks_score_in_reference_pixels_and_tell_the_truth_apart_more_sharply(scene):
+    # the same cameras on masks cut 4x finer, scored with unit_px = 4: misses of wrong cameras measure what
+    # they measured on the coarse masks (reference pixels), while the truth's cost, which is the coarse
+    # pixels' rounding, falls
+    w2c, K, masks, _ = scene
+    fine, _ = render(w2c, intrinsics(4, 4), size=4 * SIZE)
+    dist = torch.full((4,), DIST, dtype=torch.float64)
+    az = torch.stack([AZ, AZ + torch.tensor([0, 0.35, 0, 0]).double(), AZ + torch.tensor([0, 0, -0.5, 0.3]).double()])
+    el = EL.expand(3, 4)
+    coarse = coherence_cost(make_problem(masks, K, dist), az, el, torch.zeros(3, 4))
+    sharp = coherence_cost(make_problem(fine, intrinsics(4, 4), dist, unit_px=4.0), az, el, torch.zeros(3, 4))
+    assert torch.allclose(sharp[1:], coarse[1:], rtol=0.25)
+    assert float(sharp[0]) < 0.5 * float(coarse[0])
+    assert float(sharp[1:].min()) > 10 * float(sharp[0])
+
+
+def test_hull_points_are_the_vertices_of_the_masks_convex_hull():
+    # taken from the boundary pixels' corners only: the same vertices as the hull of every pixel's corners
+    from scipy.spatial import ConvexHull
+
+    yy, xx = torch.meshgrid(torch.arange(120), torch.arange(120), indexing="ij")
+    m = ((xx - 50) ** 2 / 40 ** 2 + (yy - 60) ** 2 / 25 ** 2) < 1
+    m[10:40, 90:97] = True  # a detached bar
+    K = torch.tensor([[100.0, 0, 60], [0, 100.0, 60], [0, 0, 1]])
+    rays = hull_points(m, K, count=256)
+    rows, cols = m.nonzero(as_tuple=True)
+    corners = torch.cat([torch.stack([cols + dx, rows + dy], -1) for dx in (0, 1) for dy in (0, 1)]).double()
+    want = {tuple(p) for p in corners[ConvexHull(corners.numpy()).vertices].tolist()}
+    got = {(round(float(x) * 100 + 60, 3), round(float(y) * 100 + 60, 3)) for x, y, _ in rays.double().tolist()}
+    assert got == want
+
+
+def test_azimuth_flips_turn_every_small_set_of_views_but_the_gauge():
+    f = azimuth_flips(4)
+    assert f.shape == (7, 4) and bool((f[:, 0] == 0).all())
+    assert len({tuple(r) for r in f.tolist()}) == 7 and bool((f.sum(1) > 0).all())
+    assert azimuth_flips(8).shape == (7 + 21 + 35, 8)  # at most three of the seven free views
+    assert azimuth_flips(2).tolist() == [[0, 1]]
+
+
+def test_the_flip_stage_brings_back_a_view_left_on_the_far_side_of_the_orbit(scene):
+    # a start with view 2 half an orbit away, and no search to speak of: only the flip stage can turn it back
+    w2c, K, masks, _ = scene
+    dist = torch.full((4,), DIST, dtype=torch.float64)
+    turned = AZ.clone()
+    turned[2] += math.pi
+    start = torch.stack([turned, EL], -1)[None]
+    search = dict(az0=float(AZ[0]), hypotheses=4, tangent_keep=1, tangent_steps=0, keep=1, steps=0)
+    stuck = solve_orbit_poses(masks, K, dist, starts=start, **search)
+    back = solve_orbit_poses(masks, K, dist, starts=start, flip_keep=1, flip_steps=20, **search)
+    assert rel_rot_err_deg(stuck.w2c, w2c) > 90.0
+    assert rel_rot_err_deg(back.w2c, w2c) < 12.0 and back.cost < stuck.cost
+
+
 def test_cameras_at_one_place_are_excluded_not_a_perfect_score(scene):
     # with no baseline every tangent plane measures 0: four views stacked at one place would score a perfect 0
     # and an exhaustive grid of hypotheses picks exactly that; such pairs count `excluded`, as unscorable ones do
@@ -218,6 +275,21 @@ def test_hull_contains_the_surface_and_its_points_are_near_it(scene):
     hi, lo = err[c >= c.median()], err[c < c.median()]
     assert float(hi.mean()) < float(lo.mean())
     assert bool((conf[~valid] == 0).all()) and bool((pts[~valid] == 0).all())
+
+
+def test_finer_masks_carve_a_tighter_hull_that_still_holds_the_surface(scene):
+    w2c, K, masks, depth = scene
+    fine, _ = render(w2c, intrinsics(4, 4), size=4 * SIZE)
+    z_in, z_out = hull_depth_interval(masks, w2c, K)
+    f_in, f_out = hull_depth_interval(masks, w2c, K, carve_masks=fine, margin_px=1.5)
+    both = torch.isfinite(z_in) & torch.isfinite(f_in)
+    assert float(both.sum()) > 0.95 * float(torch.isfinite(z_in).sum())
+    true = depth[both].float()
+    assert bool((f_in[both] <= true + 3e-3).all()) and bool((f_out[both] >= true - 3e-3).all())
+    coarse_gap, fine_gap = (true - z_in[both]).mean(), (true - f_in[both]).mean()
+    assert float(fine_gap) < 0.8 * float(coarse_gap)  # the entry point nearer the surface
+    pts, _, ok = hull_point_maps(masks, w2c, K, carve_masks=fine, carve_margin_px=1.5)
+    assert torch.equal(ok, torch.isfinite(f_in) & masks)
 
 
 def test_a_networks_depth_is_mapped_onto_the_hull_and_recovers_what_it_cannot_see(scene):

@@ -22,7 +22,11 @@ changing the package. It also reports the relative error of the nearest of the s
 wrong object with a candidate within `--ok-deg` is `reachable` (a better ranking among the candidates could fix
 it), the others need a search that finds other minima.
 
-Usage: python tools/bench_orbit_cost.py DATASET [--views 9,18,19,20] [--ok-deg 20] [--solver K=V ...] [--json OUT]
+`--masks recon` scores (and searches) on the reconstruction input's masks instead of the segment stage's finer
+`silhouette_masks`, in the same units (pixels of the reconstruction input).
+
+Usage: python tools/bench_orbit_cost.py DATASET [--views 9,18,19,20] [--ok-deg 20] [--solver K=V ...]
+           [--masks silhouette|recon] [--json OUT]
 """
 
 from __future__ import annotations
@@ -47,7 +51,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_recon import dataset_objects, relative_rotation_errors_deg  # noqa: E402  (tools/ is not a package)
 
 
-def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None) -> dict:
+def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None, masks_from: str = "silhouette"
+                 ) -> dict:
     files = sorted(p for p in rc.iterdir() if p.suffix.lower() == ".png")
     ids = parse_views(views, len(files))
     params = RunParams(images=tuple(str(files[i]) for i in ids), view_ids=tuple(ids),
@@ -55,17 +60,22 @@ def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None
     with tempfile.TemporaryDirectory() as tmp:
         res = run_pipeline(params, Path(tmp) / "w", until="reconstruct")
         seg, rec = res.artifacts["segment"], res.artifacts["reconstruct"]
-        masks = torch.from_numpy(np.asarray(seg["recon_masks"], bool))
-        H, W = masks.shape[-2:]
-        K0, dist = framing_cameras(seg["original_sizes"], seg["recon_boxes"], (H, W))
-        prob = make_problem(masks, K0, dist)
-        w2c_gt, K_gt = _gt_cameras(params, seg)  # canonical w2c, intrinsics in the masks' pixels
+        W = np.asarray(seg["recon_masks"]).shape[-1]
+        masks = torch.from_numpy(np.asarray(seg[f"{masks_from}_masks"], bool))
+        unit = masks.shape[-1] / W  # mask pixels per reconstruction-input pixel
+        K0, dist = framing_cameras(seg["original_sizes"], seg["recon_boxes"], tuple(masks.shape[-2:]))
+        prob = make_problem(masks, K0, dist, unit_px=unit)
+        w2c_gt, K_gt = _gt_cameras(params, seg)  # canonical w2c, intrinsics in the input's pixels
         w2c_sol = torch.from_numpy(np.asarray(rec["w2c"], np.float64))
         K_sol = torch.from_numpy(np.asarray(rec["intrinsics"], np.float64))
+        K_gt, K_sol = K_gt.clone(), K_sol.clone()
+        K_gt[:, :2] *= unit  # into the masks' pixels
+        K_sol[:, :2] *= unit
     nearest = None
     if solver is not None:  # the stage's solve, from the network's cameras, with the given arguments
         az, el, _ = orbit_from_w2c(w2c_sol)
-        cands = orbit_pose_candidates(masks, K0, dist, starts=torch.stack([az, el], -1)[None], **solver)
+        cands = orbit_pose_candidates(masks, K0, dist, starts=torch.stack([az, el], -1)[None],
+                                      **{"unit_px": unit, **solver})
         w2c_sol, K_sol = cands[0].w2c, cands[0].K
         nearest = min(float(np.median(relative_rotation_errors_deg(c.w2c.numpy(), w2c_gt.numpy()))) for c in cands)
     with torch.no_grad():
@@ -90,6 +100,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--solver", nargs="*", default=None, metavar="KEY=VALUE",
                     help="orbit_pose_candidates keyword arguments (Python literals), e.g. keep=8 rank_pixels=None")
+    ap.add_argument("--masks", choices=("silhouette", "recon"), default="silhouette",
+                    help="the masks scored and searched: the segment stage's finer silhouette masks (what the "
+                         "stage searches on) or the reconstruction input's")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -98,7 +111,7 @@ def main() -> None:
         import ast
         import inspect
 
-        known = set(inspect.signature(orbit_pose_candidates).parameters) - {"masks", "K", "dist", "starts"}
+        known = set(inspect.signature(orbit_pose_candidates).parameters) - {"masks", "K", "dist", "starts", "unit_px"}
         solver = {}
         for item in a.solver:
             key, sep, value = item.partition("=")
@@ -112,7 +125,7 @@ def main() -> None:
     rows = {}
     for rc in objects:
         name = rc.parent.name
-        rows[name] = r = score_object(rc, a.views, a.ok_deg, solver)
+        rows[name] = r = score_object(rc, a.views, a.ok_deg, solver, a.masks)
         near = f"  nearest candidate {r['nearest_candidate_deg']:6.1f} deg" if "nearest_candidate_deg" in r else ""
         print(f"{name:28s} cost solution {r['cost_solution_px']:6.3f} px  true {r['cost_gt_px']:6.3f} px  "
               f"rel rot {r['rel_rot_err_median_deg']:6.1f} deg  {r['verdict']}{near}", flush=True)
@@ -123,7 +136,8 @@ def main() -> None:
           + f"; median cost solution {np.median([r['cost_solution_px'] for r in rows.values()]):.3f} px, "
           f"true {np.median([r['cost_gt_px'] for r in rows.values()]):.3f} px")
     if a.json:
-        a.json.write_text(json.dumps({"views": a.views, "ok_deg": a.ok_deg, "solver": solver, "counts": counts,
+        a.json.write_text(json.dumps({"views": a.views, "ok_deg": a.ok_deg, "masks": a.masks, "solver": solver,
+                                      "counts": counts,
                                       "objects": rows}, indent=1))
 
 

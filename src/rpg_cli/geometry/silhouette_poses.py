@@ -41,7 +41,7 @@ from rpg_cli.checks import check_shape
 from rpg_cli.errors import InputError
 from rpg_cli.geometry.silhouette import outside_distance
 
-SOLVER_VERSION = 4
+SOLVER_VERSION = 5
 """Bumped when `solve_orbit_poses` or the hull changes what they return (the reconstruct stage's cache key)."""
 
 
@@ -97,10 +97,15 @@ class OrbitProblem:
     depth_span: float  # rays are sampled over dist ± depth_span
     samples: int  # points per ray
     robust_px: float
+    unit_px: float  # mask pixels per pixel of the cost (masks cut finer than the reference size: its factor)
 
 
 def make_problem(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, pixels: int = 96,
-                 samples: int = 24, depth_span: float = 1.8, robust_px: float = 3.0) -> OrbitProblem:
+                 samples: int = 24, depth_span: float = 1.8, robust_px: float = 3.0, unit_px: float = 1.0
+                 ) -> OrbitProblem:
+    """The fixed data of a solve from masks `[V, H, W]`, K `[V, 3, 3]` (mask pixels) and distances `[V]`.
+    `unit_px`: mask pixels per pixel of the cost, so that masks cut `s` times finer than the reference size
+    (with K in their pixels) score misses, the robust scale and the priors' balance in reference pixels."""
     check_shape(masks, "[V, H, W]", "masks")
     V = masks.shape[0]
     check_shape(K, f"[{V}, 3, 3]", "K")
@@ -118,7 +123,7 @@ def make_problem(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, pixel
         pix.append(b.repeat(reps, 1)[:pixels])
     return OrbitProblem(outside_distance(masks).to(torch.float32), K.to(torch.float32),
                         dist.to(torch.float32).clamp(min=depth_span + 0.05), torch.stack(pix).float(), depth_span,
-                        samples, robust_px)
+                        samples, robust_px, float(unit_px))
 
 
 HALF_FOV_RANGE = (math.radians(5.0), math.radians(35.0))  # the `bench` protocol's FOV range, halved
@@ -203,7 +208,7 @@ def camera_coherence_cost(prob: OrbitProblem, w2c: torch.Tensor, K: torch.Tensor
     Xf = cen[:, :, None, None, :] + dwld[:, :, :, None, :] * tf[..., None]
     miss = _ray_points_miss(prob, R, t, fx, fy, cx, cy, Xf).min(dim=-1).values  # [B, V, P]
     r = prob.robust_px
-    return (r * torch.log1p(miss / r)).mean(dim=(1, 2))
+    return (r * torch.log1p(miss / (prob.unit_px * r))).mean(dim=(1, 2))
 
 
 def hull_points(mask: torch.Tensor, K: torch.Tensor, count: int = 64) -> torch.Tensor:
@@ -213,11 +218,16 @@ def hull_points(mask: torch.Tensor, K: torch.Tensor, count: int = 64) -> torch.T
     along these rays."""
     from scipy.spatial import ConvexHull
 
-    rows, cols = mask.nonzero(as_tuple=True)
-    if rows.numel() == 0:
+    m = mask.bool()
+    if not bool(m.any()):
         raise InputError("empty mask")
-    corners = torch.cat([torch.stack([cols + dx, rows + dy], -1) for dx in (0, 1) for dy in (0, 1)]).double()
-    corners = torch.unique(corners, dim=0)
+    # the hull's vertices are corners of boundary pixels (an inner pixel's corners lie between its
+    # neighbours'): only those are handed to Qhull, sorted and without repeats (fine masks have many pixels)
+    pad = F.pad(m[None, None].float(), (1, 1, 1, 1))[0, 0]
+    inner = (pad[:-2, 1:-1] > 0) & (pad[2:, 1:-1] > 0) & (pad[1:-1, :-2] > 0) & (pad[1:-1, 2:] > 0)
+    rows, cols = (m & ~inner).nonzero(as_tuple=True)
+    c = torch.cat([torch.stack([cols + dx, rows + dy], -1) for dx in (0, 1) for dy in (0, 1)]).numpy()
+    corners = torch.from_numpy(np.unique(c, axis=0)).double()
     try:
         verts = corners[torch.from_numpy(ConvexHull(corners.numpy()).vertices)]
     except Exception:  # degenerate (a line of pixels): every corner
@@ -340,7 +350,9 @@ def orbit_pose_candidates(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tens
                           starts: torch.Tensor | None = None, az0: float = 0.0, hypotheses: int = 32768,
                           tangent_keep: int = 128, tangent_steps: int = 60, keep: int = 16, steps: int = 30,
                           prior: float = 0.05, scale_prior: float = 1.0, fov: bool = True, seed: int = 0,
-                          lr_deg: float = 2.0, rank_pixels: int | None = 32) -> list[OrbitSolution]:
+                          lr_deg: float = 2.0, rank_pixels: int | None = 32, flip_keep: int = 0,
+                          flip_steps: int = 20, flip_rounds: int = 1, unit_px: float = 1.0
+                          ) -> list[OrbitSolution]:
     """Search the orbit poses of V views from their masks (module doc) -> every refined survivor, least cost
     first (ties in their search order).
 
@@ -366,8 +378,14 @@ def orbit_pose_candidates(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tens
         lr_deg: Adam's step in degrees (and in log scale × 1/57).
         rank_pixels: rank the tangency stage's survivors for the coherence stage by the coherence cost on this
             many boundary pixels per view (None: by their tangency cost).
+        flip_keep, flip_steps, flip_rounds: after the coherence stage, the best `flip_keep` solutions each
+            with every set of up to three views (not view 0) turned by 180° about +Y (`azimuth_flips`) are
+            refined by `flip_steps` more steps and join the candidates; each further round flips the best of
+            the last round's (0: no flip stage).
+        unit_px: mask pixels per pixel of the cost (`make_problem`): masks cut `unit_px` times finer than the
+            reference size, with K and the priors' balance as at that size.
     """
-    prob = make_problem(masks, K, dist)
+    prob = make_problem(masks, K, dist, unit_px=unit_px)
     V = masks.shape[0]
     dt = torch.float32
     g = torch.Generator().manual_seed(int(seed))
@@ -384,7 +402,7 @@ def orbit_pose_candidates(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tens
     free = torch.ones(V, dtype=dt)
     free[0] = 0.0
     rays = torch.stack([hull_points(masks[v], prob.K[v]) for v in range(V)])
-    px = float(prob.K[:, 0, 0].mean())  # radians of tangency -> pixels, about
+    px = float(prob.K[:, 0, 0].mean()) / prob.unit_px  # radians of tangency -> (cost) pixels, about
 
     def tangent(a, e, g):  # g fixed per hypothesis: a free field of view lets the search drift to extremes
         return (tangency_cost(rays, prob.dist, a * free, e, fov_shift=g) * px
@@ -421,6 +439,19 @@ def orbit_pose_candidates(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tens
     n_starts = min(n_starts, 1)  # the first start (kept at index 0) goes on
     pick = best_of(score, keep)
     az, el, gs, ls = adam([az[pick], el[pick], gs[pick], ls[pick]], coherent, steps)
+    flips = azimuth_flips(V).to(dt) * math.pi  # [Fl, V]
+    n_f = flips.shape[0]
+    seen = 0  # hypotheses before this index have been flipped already
+    for _ in range(flip_rounds if flip_keep > 0 else 0):
+        # the best few not yet flipped, each with views turned half-way round the orbit, refined again
+        with torch.no_grad():
+            order = torch.argsort(coherent(az, el, gs, ls), stable=True)
+        top = order[order >= seen][:flip_keep] if seen else order[:flip_keep]
+        seen = az.shape[0]
+        fa = (az[top, None, :] + flips[None]).reshape(-1, V)
+        rep = lambda x: x[top].repeat_interleave(n_f, 0)  # noqa: E731
+        fa, fe, fg, fl = adam([fa, rep(el), rep(gs), rep(ls)], coherent, flip_steps)
+        az, el, gs, ls = (torch.cat([a, b]) for a, b in ((az, fa), (el, fe), (gs, fg), (ls, fl)))
     out = []
     with torch.no_grad():
         final = coherent(az, el, gs, ls)
@@ -437,9 +468,21 @@ def orbit_pose_candidates(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tens
     return out
 
 
+def azimuth_flips(v: int, max_views: int = 3) -> torch.Tensor:
+    """`[F, v]` 0/1 rows: every non-empty set of at most `max_views` views other than view 0 (the gauge), the
+    views a hypothesis turns by 180° about +Y. Two views half an orbit apart see mirror silhouettes of a
+    shape with a mirror plane (a car, a wedge, a table), so a search that lands one view on the wrong side
+    stays there: the coherence cost rises between the two."""
+    from itertools import combinations
+
+    rows = [[1 if j in c else 0 for j in range(v)]
+            for n in range(1, min(max_views, v - 1) + 1) for c in combinations(range(1, v), n)]
+    return torch.tensor(rows, dtype=torch.int64).reshape(-1, v)
+
+
 def hull_depth_interval(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, samples: int = 64,
-                        bisections: int = 6, depth_span: float = 1.8, margin_px: float = 1.0
-                        ) -> tuple[torch.Tensor, torch.Tensor]:
+                        bisections: int = 6, depth_span: float = 1.8, margin_px: float = 1.0,
+                        carve_masks: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Where each mask pixel's ray passes through the visual hull of the other views' masks.
 
     masks `[V, H, W]` bool, w2c `[V, 4, 4]`, K `[V, 3, 3]` (mask pixels) -> (z_in, z_out) `[V, H, W]` float32:
@@ -447,14 +490,22 @@ def hull_depth_interval(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor,
     `margin_px` of every other mask: the first and last of `samples` points over the camera distance ±
     `depth_span` that do, each then refined by `bisections` halvings of the step before (after) it; NaN
     outside the mask or where the ray misses the hull. Every surface point the view sees lies in
-    [z_in, z_out]."""
+    [z_in, z_out]. `carve_masks` `[V, sH, sW]`: the same masks cut `s` times finer (the segment stage's
+    silhouette masks) carve the hull instead, `margin_px` then counting their pixels; the rays stay those of
+    `masks`' pixels."""
     check_shape(masks, "[V, H, W]", "masks")
     V, H, W = masks.shape
     check_shape(w2c, f"[{V}, 4, 4]", "w2c")
     check_shape(K, f"[{V}, 3, 3]", "K")
     w2c = w2c.double()
     K = K.double()
-    dmap = outside_distance(masks)
+    Kc, Hc, Wc = K, H, W  # the masks that carve, and their pixels
+    if carve_masks is not None:
+        check_shape(carve_masks, f"[{V}, H, W]", "carve_masks")
+        Hc, Wc = carve_masks.shape[-2:]
+        Kc = K.clone()
+        Kc[:, :2] *= Wc / W
+    dmap = outside_distance(masks if carve_masks is None else carve_masks)
     R, t = w2c[:, :3, :3], w2c[:, :3, 3]
     cen = -(R.transpose(1, 2) @ t[..., None])[..., 0]
     dist = cen.norm(dim=-1)
@@ -476,11 +527,11 @@ def hull_depth_interval(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor,
                     continue
                 xc = X @ R[k].T + t[k]
                 zk = xc[..., 2]
-                u = K[k, 0, 0] * xc[..., 0] / zk.clamp(min=1e-6) + K[k, 0, 2]
-                v = K[k, 1, 1] * xc[..., 1] / zk.clamp(min=1e-6) + K[k, 1, 2]
+                u = Kc[k, 0, 0] * xc[..., 0] / zk.clamp(min=1e-6) + Kc[k, 0, 2]
+                v = Kc[k, 1, 1] * xc[..., 1] / zk.clamp(min=1e-6) + Kc[k, 1, 2]
                 ci, ri = u.floor().long(), v.floor().long()
-                seen = (zk > 1e-3) & (ci >= 0) & (ci < W) & (ri >= 0) & (ri < H)
-                ok &= seen & (dmap[k][ri.clamp(0, H - 1), ci.clamp(0, W - 1)] <= margin_px)
+                seen = (zk > 1e-3) & (ci >= 0) & (ci < Wc) & (ri >= 0) & (ri < Hc)
+                ok &= seen & (dmap[k][ri.clamp(0, Hc - 1), ci.clamp(0, Wc - 1)] <= margin_px)
             return ok
 
         zs = (dist[j] + torch.linspace(-depth_span, depth_span, samples, dtype=torch.float64)).clamp(min=1e-3)
@@ -578,7 +629,8 @@ def fit_depth_to_intervals(depth: torch.Tensor, z_in: torch.Tensor, z_out: torch
 
 
 def hull_point_maps(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, thickness_scale: float = 0.1,
-                    depth: torch.Tensor | None = None, fits: list | None = None
+                    depth: torch.Tensor | None = None, fits: list | None = None,
+                    carve_masks: torch.Tensor | None = None, carve_margin_px: float = 1.0
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The visual hull's surface as each view sees it: masks `[V, H, W]`, cameras -> (world points
     `[V, H, W, 3]` float32, confidence `[V, H, W]` float32, valid `[V, H, W]` bool).
@@ -592,8 +644,10 @@ def hull_point_maps(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, thi
     depth, mapped per view onto the hull (`fit_depth_to_intervals`: affine, agreeing with the hull's rims),
     falls on the ray, clamped into the pixel's interval: the hull cannot see a concavity (a bowl's inside, a
     lamp's shade), a depth map can, and the hull keeps it from straying outside the silhouettes. Each view's
-    fit (a, b, rim residual, fraction inside) is appended to `fits` when given."""
-    z_in, z_out = hull_depth_interval(masks, w2c, K)
+    fit (a, b, rim residual, fraction inside) is appended to `fits` when given. `carve_masks` (and
+    `carve_margin_px`, in their pixels): finer masks that carve the hull (`hull_depth_interval`)."""
+    z_in, z_out = (hull_depth_interval(masks, w2c, K) if carve_masks is None else
+                   hull_depth_interval(masks, w2c, K, carve_masks=carve_masks, margin_px=carve_margin_px))
     V, H, W = masks.shape
     w2c = w2c.double()
     K = K.double()

@@ -47,6 +47,10 @@ from rpg_cli.geometry.crop import box_affine
 from rpg_cli.stages.common import StageContext, StageOutput
 from rpg_cli.stages.model_configs import recon_config
 
+HULL_CARVE_MARGIN = 1.0
+"""`--mask-refine hull` carves the visual hull with the segment stage's fine silhouette masks, letting a point
+project this many reconstruction-input pixels outside another view's mask."""
+
 
 def inputs(p) -> tuple[str, ...]:
     return ("segment",) if p.images else ()
@@ -68,7 +72,7 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
         if p.mask_refine == "hull":
             from rpg_cli.geometry.silhouette_poses import ASSUMED_FOV_DEG, SOLVER_VERSION
 
-            own["hull"] = {"fov_deg": ASSUMED_FOV_DEG, "solver": SOLVER_VERSION}
+            own["hull"] = {"fov_deg": ASSUMED_FOV_DEG, "solver": SOLVER_VERSION, "carve_margin": HULL_CARVE_MARGIN}
             if len(p.images) == 1:
                 own["hull"]["inflation"] = {"elevation_deg": SINGLE_VIEW_ELEVATION_DEG, "sheets": SHEET_CONFIDENCE}
                 if not p.gt_cameras:
@@ -266,16 +270,20 @@ def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.T
 
     V, H, W = masks.shape
     meta: dict[str, Any] = {}
+    fine = torch.from_numpy(np.asarray(seg["silhouette_masks"], bool))  # the same masks, cut finer
+    unit = fine.shape[-1] / W
     if p.gt_cameras:
         w2c, K = _gt_cameras(p, seg)
     else:
-        K0, dist = framing_cameras(seg["original_sizes"], seg["recon_boxes"], (H, W))
+        K0, dist = framing_cameras(seg["original_sizes"], seg["recon_boxes"], tuple(fine.shape[-2:]))
         az, el, _ = orbit_from_w2c(w2c_net.double())
-        sol = solve_orbit_poses(masks, K0, dist, starts=torch.stack([az, el], -1)[None])
-        w2c, K = sol.w2c, sol.K
+        sol = solve_orbit_poses(fine, K0, dist, starts=torch.stack([az, el], -1)[None], unit_px=unit)
+        w2c, K = sol.w2c, sol.K.clone()
+        K[:, :2] /= unit  # into the reconstruction input's pixels
         meta = {"coherence_start_px": round(float(sol.start_cost), 3), "coherence_px": round(sol.cost, 3)}
     fits: list[dict] = []
-    world, conf, valid = hull_point_maps(masks, w2c, K, depth=depth_net, fits=fits)
+    world, conf, valid = hull_point_maps(masks, w2c, K, depth=depth_net, fits=fits, carve_masks=fine,
+                                         carve_margin_px=HULL_CARVE_MARGIN * unit)
     meta["depth_fits"] = fits
     if not p.gt_cameras:  # the silhouettes leave the turn about +Y free: square the hull to the axes
         world, w2c, meta["yaw_deg"] = _square_to_axes(world, valid, w2c)

@@ -5,7 +5,8 @@ Mask source per image: its alpha channel when it carries a real mask, else a use
 The artifact holds, per view: the reconstruction model's input (white-composited, resized/cropped as
 its preprocessing does) with its mask, the conditioner's input (alpha crop with 0.15 border, white
 background) and both crop boxes (`[x0, y0, x1, y1]` in original pixels, mapped linearly onto the
-output image) so pixels and intrinsics map back.
+output image) so pixels and intrinsics map back, and the same masks cut finer (`silhouette_masks`, at
+`SILHOUETTE_SCALE` times the reconstruction input's size) for the silhouette camera search.
 """
 
 from __future__ import annotations
@@ -24,6 +25,11 @@ from rpg_cli.stages.model_configs import recon_config, shape_config
 
 MASK_SOURCES = ("alpha", "user", "fallback")
 MAX_SIDE = 2048
+SILHOUETTE_SCALE = 4
+"""`silhouette_masks` are cut with the reconstruction crop boxes at this many times the model's input size
+(about a 512² render's own pixels at 112): the silhouette camera search (`silhouette_poses`) scores sub-pixel
+misses, which masks at the model's 112 px round away (on 25 test-split renders the true cameras cost less
+than the search's answer for 23 objects at 4x against 17 at 1x, `tools/bench_orbit_cost.py`)."""
 
 
 def inputs(p) -> tuple[str, ...]:
@@ -39,6 +45,7 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
         "cond_size": shape_config(ctx).image_size,
         "border_ratio": 0.15,
         "max_side": MAX_SIDE,
+        "silhouette_scale": SILHOUETTE_SCALE,
     }
     if p.masks_dir:
         from rpg_cli.stages.segment_algo import find_user_mask
@@ -121,6 +128,7 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
 
     p = ctx.params
     recon_imgs, recon_masks, recon_boxes, cond_imgs, cond_boxes, sizes, sources = [], [], [], [], [], [], []
+    sil_masks, sil = [], int(params["silhouette_scale"])
     n = len(p.images)
     for i, f in enumerate(p.images):
         img = load_image(f, max_side=params["max_side"])
@@ -129,6 +137,8 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
         soft = img.alpha if source == "alpha" and img.alpha is not None else mask
         comp = composite_on_white(img.rgb, soft)
         r_img, r_mask, r_box = recon_preprocess(comp, mask, params["recon_size"], params["recon_mode"])
+        m_full = torch.from_numpy(mask.astype(np.float32))[None]
+        sil_masks.append(_crop_resize(m_full, r_box, sil * r_mask.shape[0], sil * r_mask.shape[1], fill=0.0)[0] > 0.5)
         c_img, c_box = preprocess_image(img.rgb, soft, size=params["cond_size"], border_ratio=params["border_ratio"])
         # crop boxes are in the pixels of the loaded (possibly downscaled) image: map to the file's pixels
         s = img.original_size[0] / img.rgb.shape[1]
@@ -148,6 +158,7 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
             top = extra // 2
             recon_imgs[i] = F.pad(t, (0, 0, top, extra - top), value=1.0)
             recon_masks[i] = F.pad(recon_masks[i], (0, 0, top, extra - top), value=False)
+            sil_masks[i] = F.pad(sil_masks[i], (0, 0, sil * top, sil * (extra - top)), value=False)
             x0, y0, x1, y1 = recon_boxes[i]
             per_px = (y1 - y0) / t.shape[1]
             recon_boxes[i] = [x0, y0 - top * per_px, x1, y1 + (extra - top) * per_px]
@@ -155,6 +166,7 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
         arrays={
             "recon_images": torch.stack(recon_imgs).numpy().astype(np.float32),
             "recon_masks": torch.stack(recon_masks).numpy(),
+            "silhouette_masks": torch.stack(sil_masks).numpy(),
             "recon_boxes": np.asarray(recon_boxes, np.float64),
             "cond_images": torch.stack(cond_imgs).numpy().astype(np.float32),
             "cond_boxes": np.asarray(cond_boxes, np.float64),
