@@ -16,7 +16,7 @@ solution's median relative rotation error over view pairs (gauge-free) and the v
     ambiguous  wrong, and the true cameras cost as much or more (the masks do not decide)
 
 `--solver KEY=VALUE` (repeatable; keyword arguments of `orbit_pose_candidates`, e.g. `keep=8 rank_pixels=None`,
-the version-3 search; `--solver` alone: the stage's own arguments) solves the same problem here instead, from the
+the version-3 search; `--solver` alone: the stage's own arguments, `HULL_SEARCH`, which any given override) solves the same problem here instead, from the
 same start as the stage (the network's cameras of a `--mask-refine none` run): a search variant is scored without
 changing the package. It also reports the relative error of the nearest of the search's refined candidates: a
 wrong object with a candidate within `--ok-deg` is `reachable` (a better ranking among the candidates could fix
@@ -44,7 +44,7 @@ from rpg_cli.geometry.silhouette_poses import (camera_coherence_cost, framing_ca
                                                orbit_pose_candidates)
 from rpg_cli.geometry.cameras import camera_centers
 from rpg_cli.pipeline import RunParams, run_pipeline
-from rpg_cli.stages.reconstruct import _gt_cameras  # the dataset's cameras exactly as --gt-cameras maps them
+from rpg_cli.stages.reconstruct import HULL_SEARCH, _gt_cameras  # the dataset's cameras exactly as --gt-cameras maps them
 from rpg_cli.views import parse_views
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -75,7 +75,7 @@ def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None
     if solver is not None:  # the stage's solve, from the network's cameras, with the given arguments
         az, el, _ = orbit_from_w2c(w2c_sol)
         cands = orbit_pose_candidates(masks, K0, dist, starts=torch.stack([az, el], -1)[None],
-                                      **{"unit_px": unit, **solver})
+                                      **{"unit_px": unit, **HULL_SEARCH, **solver})
         w2c_sol, K_sol = cands[0].w2c, cands[0].K
         nearest = min(float(np.median(relative_rotation_errors_deg(c.w2c.numpy(), w2c_gt.numpy()))) for c in cands)
     with torch.no_grad():

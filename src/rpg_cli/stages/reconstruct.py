@@ -50,6 +50,8 @@ from rpg_cli.stages.model_configs import recon_config
 HULL_CARVE_MARGIN = 1.0
 """`--mask-refine hull` carves the visual hull with the segment stage's fine silhouette masks, letting a point
 project this many reconstruction-input pixels outside another view's mask."""
+HULL_SEARCH: dict[str, Any] = {"flip_keep": 0}
+"""Keyword arguments of the silhouette camera search (`orbit_pose_candidates`) beyond its defaults."""
 
 
 def inputs(p) -> tuple[str, ...]:
@@ -72,7 +74,8 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
         if p.mask_refine == "hull":
             from rpg_cli.geometry.silhouette_poses import ASSUMED_FOV_DEG, SOLVER_VERSION
 
-            own["hull"] = {"fov_deg": ASSUMED_FOV_DEG, "solver": SOLVER_VERSION, "carve_margin": HULL_CARVE_MARGIN}
+            own["hull"] = {"fov_deg": ASSUMED_FOV_DEG, "solver": SOLVER_VERSION, "carve_margin": HULL_CARVE_MARGIN,
+                           "search": dict(HULL_SEARCH)}
             if len(p.images) == 1:
                 own["hull"]["inflation"] = {"elevation_deg": SINGLE_VIEW_ELEVATION_DEG, "sheets": SHEET_CONFIDENCE}
                 if not p.gt_cameras:
@@ -277,7 +280,8 @@ def _hull_reconstruction(p, seg: Artifact, masks: torch.Tensor, w2c_net: torch.T
     else:
         K0, dist = framing_cameras(seg["original_sizes"], seg["recon_boxes"], tuple(fine.shape[-2:]))
         az, el, _ = orbit_from_w2c(w2c_net.double())
-        sol = solve_orbit_poses(fine, K0, dist, starts=torch.stack([az, el], -1)[None], unit_px=unit)
+        sol = solve_orbit_poses(fine, K0, dist, starts=torch.stack([az, el], -1)[None], unit_px=unit,
+                                **HULL_SEARCH)
         w2c, K = sol.w2c, sol.K.clone()
         K[:, :2] /= unit  # into the reconstruction input's pixels
         meta = {"coherence_start_px": round(float(sol.start_cost), 3), "coherence_px": round(sol.cost, 3)}
