@@ -20,7 +20,7 @@ the version-3 search; `--solver` alone: the stage's own arguments, `HULL_SEARCH`
 same start as the stage (the network's cameras of a `--mask-refine none` run): a search variant is scored without
 changing the package. It also reports the relative error of the nearest of the search's refined candidates: a
 wrong object with a candidate within `--ok-deg` is `reachable` (a better ranking among the candidates could fix
-it), the others need a search that finds other minima.
+it), the others need a search that finds other minima; and the median time of the search (`--threads`).
 
 `--masks recon` scores (and searches) on the reconstruction input's masks instead of the segment stage's finer
 `silhouette_masks`, in the same units (pixels of the reconstruction input).
@@ -35,6 +35,7 @@ import argparse
 import json
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -74,8 +75,10 @@ def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None
     nearest = None
     if solver is not None:  # the stage's solve, from the network's cameras, with the given arguments
         az, el, _ = orbit_from_w2c(w2c_sol)
+        t0 = time.perf_counter()
         cands = orbit_pose_candidates(masks, K0, dist, starts=torch.stack([az, el], -1)[None],
                                       **{"unit_px": unit, **HULL_SEARCH, **solver})
+        solve_s = time.perf_counter() - t0
         w2c_sol, K_sol = cands[0].w2c, cands[0].K
         nearest = min(float(np.median(relative_rotation_errors_deg(c.w2c.numpy(), w2c_gt.numpy()))) for c in cands)
     with torch.no_grad():
@@ -89,6 +92,7 @@ def score_object(rc: Path, views: str, ok_deg: float, solver: dict | None = None
     if nearest is not None:
         row["nearest_candidate_deg"] = nearest
         row["reachable"] = verdict != "ok" and nearest <= ok_deg
+        row["solve_s"] = solve_s
     return row
 
 
@@ -132,6 +136,7 @@ def main() -> None:
     counts = {v: sum(r["verdict"] == v for r in rows.values()) for v in ("ok", "search", "ambiguous")}
     if solver is not None:
         counts["reachable"] = sum(bool(r["reachable"]) for r in rows.values())
+        counts["median_solve_s"] = round(float(np.median([r["solve_s"] for r in rows.values()])), 2)
     print(f"{len(rows)} objects: " + ", ".join(f"{k} {n}" for k, n in counts.items())
           + f"; median cost solution {np.median([r['cost_solution_px'] for r in rows.values()]):.3f} px, "
           f"true {np.median([r['cost_gt_px'] for r in rows.values()]):.3f} px")
