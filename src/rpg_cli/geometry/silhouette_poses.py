@@ -41,7 +41,7 @@ from rpg_cli.checks import check_shape
 from rpg_cli.errors import InputError
 from rpg_cli.geometry.silhouette import outside_distance
 
-SOLVER_VERSION = 6
+SOLVER_VERSION = 5
 """Bumped when `solve_orbit_poses` or the hull changes what they return (the reconstruct stage's cache key)."""
 
 
@@ -348,7 +348,7 @@ def solve_orbit_poses(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, 
 
 def orbit_pose_candidates(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tensor,
                           starts: torch.Tensor | None = None, az0: float = 0.0, hypotheses: int = 32768,
-                          tangent_keep: int = 128, tangent_steps: int = 60, keep: int = 16, steps: int = 60,
+                          tangent_keep: int = 128, tangent_steps: int = 60, keep: int = 16, steps: int = 30,
                           prior: float = 0.05, scale_prior: float = 1.0, fov: bool = True, seed: int = 0,
                           lr_deg: float = 2.0, rank_pixels: int | None = 32, flip_keep: int = 0,
                           flip_steps: int = 20, flip_rounds: int = 1, unit_px: float = 1.0
@@ -363,10 +363,11 @@ def orbit_pose_candidates(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tens
     fixed) and the best is returned. Ranking the survivors by the cost the last stage minimises, rather than by
     tangency, and keeping 16 rather than 8 were measured on 25 test-split renders (`tools/bench_orbit_cost.py`:
     16 of 20 wrong solutions were search failures, the true cameras costing less): 9 right (≤ 20° relative
-    rotation error) instead of 5 at ~15 % more time. 60 coherence steps rather than 30 (on masks cut 4× finer):
-    10 right instead of 9 and none lost, the ones right closer (box 18.5° -> 14.3°, torus 16° -> 12°), the
-    solutions' median cost 0.034 -> 0.018 px (below the true cameras' 0.020: the masks, not the search, now
-    limit most wrong ones), median search time 1.8 -> 3.0 s on 2 threads; 90 steps gave no more right.
+    rotation error) instead of 5 at ~15 % more time. 60 coherence steps rather than 30 (on masks cut 4× finer)
+    were measured and not taken: 10 right instead of 9 and none lost, the solutions' median cost 0.034 -> 0.018 px
+    (below the true cameras' 0.020), but the wrong ones move to other wrong minima and the clouds got worse
+    (`tools/bench_recon.py` F@0.1 0.595 -> 0.572 on those 25, completeness 0.168 -> 0.211 on the real objects:
+    a car's mirror-image solution, 176° off but with the right hull, became a 104° one), at 1.8 -> 3.0 s.
 
     Args:
         masks `[V, H, W]` bool; K `[V, 3, 3]` intrinsics in mask pixels; dist `[V]` camera distances.
