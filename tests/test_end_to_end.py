@@ -54,9 +54,12 @@ def test_reconstructions_are_close_to_the_ground_truth(metrics):
     # lamp 0.958, vase 0.994 (mean 0.926, min 0.835, CD 0.041 at seed 0; over seeds 0 / 3 / 6
     # 0.908 / 0.832 / 0.0459, lowest seed mean 0.884, lowest minimum 0.800). Hence mean F 0.88 -> 0.90 and CD 0.053 ->
     # 0.048; the minimum stays 0.80.
+    # Silhouette cameras searched on masks cut 4x finer (solver version 5): car 0.887, chair 0.912, lamp 0.975, vase
+    # 0.994 (mean 0.942, min 0.887, CD 0.039 at seed 0; over seeds 0 / 3 / 6 0.907 / 0.836 / 0.0447, seed means
+    # 0.942 / 0.909 / 0.870, lowest minimum 0.785). Hence mean F 0.90 -> 0.91 and CD 0.048 -> 0.046; the minimum stays.
     # A blob or a mis-wired stage (e.g. guidance 5, cameras in the wrong frame) scores F ≈ 0.3-0.5.
     f = {k: m["fscore"] for k, m in metrics.items()}
     cd = {k: m["chamfer_l1"] for k, m in metrics.items()}
-    assert sum(f.values()) / len(f) >= 0.90, f
+    assert sum(f.values()) / len(f) >= 0.91, f
     assert min(f.values()) >= 0.80, f
-    assert sum(cd.values()) / len(cd) < 0.048, cd
+    assert sum(cd.values()) / len(cd) < 0.046, cd
