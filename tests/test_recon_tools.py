@@ -312,7 +312,7 @@ def test_canonical_rows_keep_the_shapes_under_the_ratio():
 
 
 def test_orbit_cost_tells_a_search_failure_from_a_found_camera_set():
-    # the shipped chair: the version-4 search finds its cameras; the version-3 search (survivors ranked by
+    # the shipped chair: the stage's search finds its cameras; the version-3 search (survivors ranked by
     # tangency, 8 kept) does not, though the true cameras are more coherent than what it returns
     boc = _tool("bench_orbit_cost")
     rc = Path(__file__).resolve().parents[1] / "examples" / "chair_200001" / "render_cond"
@@ -322,8 +322,13 @@ def test_orbit_cost_tells_a_search_failure_from_a_found_camera_set():
     assert old["verdict"] == "search", old
     assert old["cost_gt_px"] < old["cost_solution_px"]
     assert found["cost_solution_px"] <= old["cost_solution_px"]
-    # its refined candidates: the first is the solution, so the nearest is at least as near; here one of the
-    # 8 is within 20° (16°: a better ranking among them would have fixed this search), "reachable"
-    assert old["nearest_candidate_deg"] <= 20.0 < old["rel_rot_err_median_deg"]
-    assert old["reachable"] is True
+    # its refined candidates: the first is the solution, so the nearest is at least as near (22° here)
+    assert old["nearest_candidate_deg"] <= old["rel_rot_err_median_deg"]
+    # on the reconstruction input's masks (cut 4x coarser, what the search used before version 5) one of the 8
+    # is within 20° (16°: a better ranking among them would have fixed this search), "reachable"; and the
+    # coarse masks tell the true cameras from that wrong solution less well
+    coarse = boc.score_object(rc, "9,18,19,20", 20.0, solver={"keep": 8, "rank_pixels": None}, masks_from="recon")
+    assert coarse["verdict"] == "search" and coarse["reachable"] is True
+    assert coarse["nearest_candidate_deg"] <= 20.0 < coarse["rel_rot_err_median_deg"]
+    assert old["cost_gt_px"] / old["cost_solution_px"] < 0.5 * coarse["cost_gt_px"] / coarse["cost_solution_px"]
     assert "nearest_candidate_deg" not in found  # the stage's own cameras: no candidates to report
