@@ -16,9 +16,9 @@ solution's median relative rotation error over view pairs (gauge-free) and the v
     ambiguous  wrong, and the true cameras cost as much or more (the masks do not decide)
 
 `--solver KEY=VALUE` (repeatable; keyword arguments of `orbit_pose_candidates`, e.g. `keep=8 rank_pixels=None`,
-the version-3 search; `--solver` alone: the stage's own arguments, `HULL_SEARCH`, which any given override) solves the same problem here instead, from the
-same start as the stage (the network's cameras of a `--mask-refine none` run): a search variant is scored without
-changing the package. It also reports the relative error of the nearest of the search's refined candidates: a
+the version-3 search; `--solver` alone: the stage's own arguments, `HULL_SEARCH`, which any given override)
+solves the same problem here instead, from the same start as the stage (the network's cameras of a
+`--mask-refine none` run): a search variant is scored without changing the package. It also reports the relative error of the nearest of the search's refined candidates: a
 wrong object with a candidate within `--ok-deg` is `reachable` (a better ranking among the candidates could fix
 it), the others need a search that finds other minima; and the median time of the search (`--threads`).
 
@@ -45,7 +45,8 @@ from rpg_cli.geometry.silhouette_poses import (camera_coherence_cost, framing_ca
                                                orbit_pose_candidates)
 from rpg_cli.geometry.cameras import camera_centers
 from rpg_cli.pipeline import RunParams, run_pipeline
-from rpg_cli.stages.reconstruct import HULL_SEARCH, _gt_cameras  # the dataset's cameras exactly as --gt-cameras maps them
+# the stage's search arguments, and the dataset's cameras exactly as --gt-cameras maps them
+from rpg_cli.stages.reconstruct import HULL_SEARCH, _gt_cameras
 from rpg_cli.views import parse_views
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -450,7 +450,7 @@ def orbit_pose_candidates(masks: torch.Tensor, K: torch.Tensor, dist: torch.Tens
         # the best few not yet flipped, each with views turned half-way round the orbit, refined again
         with torch.no_grad():
             order = torch.argsort(coherent(az, el, gs, ls), stable=True)
-        top = order[order >= seen][:flip_keep] if seen else order[:flip_keep]
+        top = order[order >= seen][:flip_keep]
         seen = az.shape[0]
         fa = (az[top, None, :] + flips[None]).reshape(-1, V)
         rep = lambda x: x[top].repeat_interleave(n_f, 0)  # noqa: E731
@@ -648,10 +648,9 @@ def hull_point_maps(masks: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, thi
     depth, mapped per view onto the hull (`fit_depth_to_intervals`: affine, agreeing with the hull's rims),
     falls on the ray, clamped into the pixel's interval: the hull cannot see a concavity (a bowl's inside, a
     lamp's shade), a depth map can, and the hull keeps it from straying outside the silhouettes. Each view's
-    fit (a, b, rim residual, fraction inside) is appended to `fits` when given. `carve_masks` (and
-    `carve_margin_px`, in their pixels): finer masks that carve the hull (`hull_depth_interval`)."""
-    z_in, z_out = (hull_depth_interval(masks, w2c, K) if carve_masks is None else
-                   hull_depth_interval(masks, w2c, K, carve_masks=carve_masks, margin_px=carve_margin_px))
+    fit (a, b, rim residual, fraction inside) is appended to `fits` when given. `carve_masks`: finer masks that
+    carve the hull; `carve_margin_px`: its margin, in the carving masks' pixels (`hull_depth_interval`)."""
+    z_in, z_out = hull_depth_interval(masks, w2c, K, margin_px=carve_margin_px, carve_masks=carve_masks)
     V, H, W = masks.shape
     w2c = w2c.double()
     K = K.double()

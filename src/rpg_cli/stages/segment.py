@@ -29,7 +29,8 @@ SILHOUETTE_SCALE = 4
 """`silhouette_masks` are cut with the reconstruction crop boxes at this many times the model's input size
 (about a 512² render's own pixels at 112): the silhouette camera search (`silhouette_poses`) scores sub-pixel
 misses, which masks at the model's 112 px round away (on 25 test-split renders the true cameras cost less
-than the search's answer for 23 objects at 4x against 17 at 1x, `tools/bench_orbit_cost.py`)."""
+than the search's answer for 20 objects at 4x against 14 at 1x: `tools/bench_orbit_cost.py runs/t25 --solver
+[--masks recon]`, after `tools/make_recon_testset.py --out runs/t25 --count 25`)."""
 
 
 def inputs(p) -> tuple[str, ...]:
