@@ -220,13 +220,28 @@ def test_dataset_surface_npz(tmp_path: Path) -> None:
     np.savez(tmp_path / "surface.npz", random_surface=np.concatenate([xyz, nrm], 1).astype(np.float16),
              sharp_surface=np.zeros((8, 6), np.float16))
     got = load_point_cloud(tmp_path / "surface.npz")
-    assert len(got) == 64 and got.points.dtype == np.float32
-    np.testing.assert_allclose(got.points, xyz.astype(np.float16), atol=0)
+    assert 0 < len(got) <= 64 and got.points.dtype == np.float32  # the samples facing the air (below)
+    stored = xyz.astype(np.float16).astype(np.float32)
+    assert all((stored == q).all(1).any() for q in got.points)  # each read row is a stored one, to the bit
     np.testing.assert_allclose(np.linalg.norm(got.normals, axis=1), 1.0, atol=1e-5)
     np.savez(tmp_path / "bad.npz", random_surface=np.zeros((4, 3), np.float16))
     with pytest.raises(InputError, match=r"bad.npz.*\[N, 6\]"):
         load_point_cloud(tmp_path / "bad.npz")
+    # a double shell (the dataset's watertight sheets): only the sheet facing the air is read
+    d = rng.normal(size=(20000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    two = np.concatenate([np.concatenate([0.5 + 0.4 * d, d], 1), np.concatenate([0.5 + 0.39 * d, -d], 1)])
+    np.savez(tmp_path / "shell.npz", random_surface=two.astype(np.float16))
+    got = load_point_cloud(tmp_path / "shell.npz")
+    outer = np.linalg.norm(got.points - 0.5, axis=1) > 0.395
+    assert outer.sum() > 0.97 * 20000 and (~outer).sum() < 0.02 * 20000  # the inner sheet all but gone
+    assert (np.sum(got.normals[outer] * (got.points[outer] - 0.5), 1) > 0).all()
     real = _shared() / "data" / "real" / "1b81d3db" / "surface.npz"
-    if real.exists():  # the real cube: its [0, 1] box (the shell sits 0.008 outside)
-        pts = load_point_cloud(real).points
+    if real.exists():  # the real cube: its [0, 1] box (the shell sits 0.008 outside); of its two sheets, the outer
+        pc = load_point_cloud(real)
+        pts = pc.points
         assert pts.shape[1] == 3 and -0.02 < pts.min() and pts.max() < 1.01
+        q = np.abs(pts - 0.4951) / 0.50293  # about the box's centre and half-size: the faces at 1
+        axis = q.argmax(1)
+        assert np.mean(q.max(1) > 0.98) > 0.99  # on the faces, not 1/64 inside them
+        assert np.mean(pc.normals[np.arange(len(pts)), axis] * np.sign(pts[np.arange(len(pts)), axis] - 0.4951) > 0.9) > 0.97  # (edges: another axis)

@@ -5,7 +5,9 @@ more reliable) and colors [N, 3] (float32 in [0, 1]). PLY vertex properties read
 confidence (or conf), red green blue (uchar 0..255 or float 0..1). NPY: [N, 3] xyz, [N, 6] xyz+normal,
 [N, 7] xyz+normal+confidence. NPZ keys: points|xyz, normals, confidence|conf, colors; or a Hunyuan3D-2.1
 dataset `surface.npz` (`random_surface` [N, 6] float16: xyz + normal in its [0, 1] box, which
-`rpg invert --normalize` maps into the canonical cube; `sharp_surface` is not read).
+`rpg invert --normalize` maps into the canonical cube; `sharp_surface` is not read). Such a file samples two
+sheets a small gap apart, the inner one with inward normals; only the samples of the sheet facing the air are
+read (`geometry.shell.outer_shell`; all of them if that would keep less than `OUTER_SHELL_MIN_FRACTION`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,10 @@ from rpg_cli.cache import atomic_write_bytes  # noqa: F401 - re-exported for io 
 import numpy as np
 
 from rpg_cli.errors import InputError
+from rpg_cli.geometry.shell import outer_shell
+
+OUTER_SHELL_MIN_FRACTION = 0.2
+"""A dataset surface.npz is read whole when fewer of its samples than this face the air (not a double shell)."""
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -230,7 +236,11 @@ def _from_npz(path: Path) -> PointCloud:
         a = a.astype(np.float32)
         nrm = a[:, 3:6]
         norm = np.linalg.norm(nrm, axis=1, keepdims=True)
-        return PointCloud(a[:, :3], np.where(norm > 0, nrm / np.maximum(norm, 1e-12), 0.0).astype(np.float32))
+        nrm = np.where(norm > 0, nrm / np.maximum(norm, 1e-12), 0.0).astype(np.float32)
+        outer = outer_shell(a[:, :3], nrm)  # its two sheets: the one facing the air is the surface
+        if outer.mean() >= OUTER_SHELL_MIN_FRACTION:
+            return PointCloud(a[outer, :3], nrm[outer])
+        return PointCloud(a[:, :3], nrm)
     key = "points" if "points" in d else "xyz" if "xyz" in d else None
     if key is None:
         raise InputError(f"{path}: .npz needs a 'points' or 'xyz' array (or a dataset surface.npz's "
