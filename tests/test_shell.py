@@ -43,3 +43,7 @@ def test_a_single_sheet_is_kept_and_a_sample_that_faces_no_one_is_not():
     assert outer_shell(p, p).mean() > 0.97  # one sheet, outward normals: all of it faces the air
     assert outer_shell(p, -p).mean() < 0.01  # normals turned inward: seen from behind only
     assert not outer_shell(np.zeros((4, 3)), np.ones((4, 3))).any()  # no extent
+    assert outer_shell(np.zeros((0, 3)), np.zeros((0, 3))).shape == (0,)
+    bad = p.copy()
+    bad[0] = np.nan
+    assert not outer_shell(bad, p).any()  # not placeable: nothing kept, no warning

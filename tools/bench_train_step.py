@@ -46,9 +46,13 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     if a.init_from is not None:
+        from rpg_cli.errors import RpgError
         from rpg_cli.models.hunyuan.loader import from_pretrained
 
-        m = from_pretrained(a.init_from)
+        try:
+            m = from_pretrained(a.init_from)
+        except (RpgError, OSError) as e:
+            ap.error(f"--init-from {a.init_from}: {e}")
         params = dict(m.config["model"]["params"])
         dino = dict(m.config["conditioner"]["params"]["main_image_encoder"]["kwargs"]["config"])
         vp = {"num_latents": params["input_size"], "embed_dim": params["in_channels"]}

@@ -4,13 +4,12 @@ That dataset samples `random_surface` on its watertight mesh, which wraps the ob
 small gap apart (about 1/64 of the box): one faces the air with outward normals, the other faces into the gap
 with the opposite normals, and each holds about half of the samples (48-49 % inward on the three objects of
 `../shared/data/real`). A ShapeVAE expects one sheet with outward normals; fed both, it decodes the cube of that
-folder at CD-L1 0.066 instead of 0.021 (`rpg invert surface.npz --normalize --init inv`).
+folder at CD-L1 0.066, the outer sheet alone at 0.028 (`python tools/bench_invert_cloud.py`).
 
 `outer_shell` keeps the samples seen from outside: orthographic z-buffers of the samples along 26 directions (the
 faces, edges and corners of a cube), a grid of `resolution` pixels per extent each (fewer for a sparse cloud, so that
-a pixel holds a few samples of the front sheet); a sample is kept when,
-in some direction its normal faces, it lies within `tolerance` (a fraction of the extent) of its pixel's
-front-most sample. The inner sheet lies a gap behind the outer one wherever the outer is seen, so it is never in
+a pixel holds a few samples of the front sheet); a sample is kept when, in some direction its normal faces, it
+lies within `tolerance` (a fraction of the extent) of its pixel's front-most sample. The inner sheet lies a gap behind the outer one wherever the outer is seen, so it is never in
 front; the outer sheet faces some direction within 35° of its normal, where a pixel's depth spread stays under
 the tolerance."""
 
@@ -36,8 +35,10 @@ def outer_shell(points: np.ndarray, normals: np.ndarray, resolution: int = 64, t
     """
     p = np.asarray(points, np.float64)
     n = np.asarray(normals, np.float64)
-    extent = float((p.max(0) - p.min(0)).max()) if len(p) else 0.0
     keep = np.zeros(len(p), bool)
+    if len(p) == 0 or not (np.isfinite(p).all() and np.isfinite(n).all()):
+        return keep  # nothing a z-buffer can place (the readers reject such clouds themselves)
+    extent = float((p.max(0) - p.min(0)).max())
     if extent <= 0:
         return keep
     p = (p - p.mean(0)) / extent  # within a unit ball of radius sqrt(3)/2

@@ -238,7 +238,7 @@ def _from_npz(path: Path) -> PointCloud:
         norm = np.linalg.norm(nrm, axis=1, keepdims=True)
         nrm = np.where(norm > 0, nrm / np.maximum(norm, 1e-12), 0.0).astype(np.float32)
         outer = outer_shell(a[:, :3], nrm)  # its two sheets: the one facing the air is the surface
-        if outer.mean() >= OUTER_SHELL_MIN_FRACTION:
+        if len(a) and outer.mean() >= OUTER_SHELL_MIN_FRACTION:
             return PointCloud(a[outer, :3], nrm[outer])
         return PointCloud(a[:, :3], nrm)
     key = "points" if "points" in d else "xyz" if "xyz" in d else None
