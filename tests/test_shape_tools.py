@@ -136,9 +136,11 @@ def test_dit_trainer_runs_resumes_exports_and_ships(tmp_path):
     best = torch.load(export / "best.pt", weights_only=False)
     assert best["meta"]["vae_tag"] == td.vae_tag(vae) and best["dit_params"]["input_size"] == 16
     assert best["meta"]["weights"] in ("raw", "ema")
-    subprocess.run(cmd, check=True, capture_output=True, env=env)
+    resume = cmd[:2] + cmd[4:]  # without --size: the run's own size is kept, and named so in the log
+    subprocess.run(resume, check=True, capture_output=True, env=env)
     log = (export / "train.log").read_text()
     assert "resumed at step 3" in log and "weight EMA resumed (3 updates)" in log
+    assert "size s: DiT" in log.split("resumed at step 3")[1] and "size m" not in log
 
     # the sample-quality benchmark runs on the same data and scores every shape for each export
     report = tmp_path / "samples.json"

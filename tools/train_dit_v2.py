@@ -411,8 +411,9 @@ def main() -> None:
         if a.init_from is not None and ckpt.exists() and prev.get("init_from") != str(a.init_from):
             ap.error(f"--init-from: {run} already holds a run (from {prev.get('init_from') or 'scratch'}); a run is "
                      "initialised once, when it begins")
-        if prev.get("dit_params"):  # the architecture the run recorded when it began
+        if prev.get("dit_params"):  # the architecture the run recorded when it began (and its size's name)
             params, dino = prev["dit_params"], prev["dino_config"]
+            a.size = prev.get("size") or a.size
         elif a.init_from is not None:
             try:
                 params, dino, start = shipped_start(a.init_from, vx, new_space=a.new_latent_space)
