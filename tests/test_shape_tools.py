@@ -248,7 +248,7 @@ def _write_geo(root: Path, split: str, items: range, n_surf: int = 8192, n_vol: 
              seed=np.arange(items.start, items.stop), **{k: np.stack(v) for k, v in rows.items()})
 
 
-def test_vae_trainer_runs_resumes_extends_and_exports(tmp_path):
+def test_vae_trainer_runs_resumes_extends_tails_and_exports(tmp_path):
     data = tmp_path / "data"
     _write_geo(data, "train", range(0, 3))
     _write_geo(data, "val", range(0, 2))
@@ -270,6 +270,10 @@ def test_vae_trainer_runs_resumes_extends_and_exports(tmp_path):
     log = (export / "train.log").read_text()
     assert "resumed at step 2" in log and "extended from 2 to 3" in log
     assert torch.load(run / "ckpt.pt", weights_only=False)["run"]["step"] == 3
+    subprocess.run(cmd + ["--tail", "1"], check=True, capture_output=True, env=env)  # one more step, to the floor
+    ck = torch.load(run / "ckpt.pt", weights_only=False)
+    assert ck["run"]["step"] == 4 and ck["run"]["total"] == 4 and ck["run"]["tail"]["start"] == 3
+    assert "cosine tail: from step 3" in (export / "train.log").read_text()
 
 
 def _cond_pretrain_data(root: Path) -> None:

@@ -19,6 +19,25 @@ def test_schedule_warms_up_then_decays_to_the_floor():
     assert lr[1000] == pytest.approx(0.05) and lr[550] == pytest.approx(0.525)
 
 
+
+def test_a_tail_anneals_from_the_current_rate_to_the_floor_without_a_jump():
+    st = T.RunState(step=300, total=1000)
+    before = T.scheduled_lr(st, 1.0, warmup=100)
+    assert before == pytest.approx(T.lr_at_step(300, 1000, 1.0, warmup=100))  # no tail: the plain schedule
+    line = T.start_tail(st, 200, 1.0, warmup=100)
+    assert st.total == 500 and st.tail == {"start": 300, "lr": before} and "step 500" in line
+    lr = []
+    for s in range(300, 501):
+        st.step = s
+        lr.append(T.scheduled_lr(st, 1.0, warmup=100))
+    assert lr[0] == pytest.approx(before) and lr[-1] == pytest.approx(0.05)  # continuous, then at the floor
+    assert lr[100] == pytest.approx(0.05 + (before - 0.05) / 2)  # cosine: halfway in rate at halfway in steps
+    assert all(a >= b - 1e-12 for a, b in zip(lr, lr[1:]))
+    st.step = 700
+    assert T.scheduled_lr(st, 1.0, warmup=100) == pytest.approx(0.05)  # past the end: stays at the floor
+    with pytest.raises(ValueError):
+        T.start_tail(st, 0, 1.0)
+
 def test_cursor_walks_a_permutation_per_epoch_and_resumes_exactly():
     c = T.Cursor(n=7, seed=3)
     first = np.concatenate([c.take(3) for _ in range(3)])[:7]

@@ -43,6 +43,30 @@ def lr_at_step(step: int, total: int, base: float, warmup: int = 500, floor: flo
     return base * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * p)))
 
 
+def scheduled_lr(state: "RunState", base: float, warmup: int = 500, floor: float = 0.05) -> float:
+    """The learning rate of `state`'s step: `lr_at_step` over its schedule, or, once a tail is set
+    (`start_tail`), a cosine from the rate the tail started at down to `floor * base` at `state.total`."""
+    if not state.tail:
+        return lr_at_step(state.step, state.total, base, warmup, floor)
+    start, lr0 = int(state.tail["start"]), float(state.tail["lr"])
+    p = min(max(state.step - start, 0) / max(state.total - start, 1), 1.0)
+    end = floor * base
+    return end + (lr0 - end) * 0.5 * (1 + math.cos(math.pi * p))
+
+
+def start_tail(state: "RunState", steps: int, base: float, warmup: int = 500, floor: float = 0.05) -> str:
+    """Shorten a resumed run's schedule: from the current step, anneal for `steps` more steps, continuously
+    from the rate it has now (no jump), to the floor. Returns the line to log."""
+    if steps < 1:
+        raise ValueError(f"a tail needs at least one step, not {steps}")
+    lr0 = scheduled_lr(state, base, warmup, floor)
+    old = state.total
+    state.tail = {"start": state.step, "lr": lr0}
+    state.total = state.step + steps
+    return (f"cosine tail: from step {state.step} (lr {lr0:.3g}) to the floor {floor * base:.3g} at step "
+            f"{state.total} (the schedule ran to {old})")
+
+
 @dataclass
 class Cursor:
     """Position in a seeded per-epoch permutation of `n` items."""
@@ -112,6 +136,7 @@ class RunState:
     best_val: float = float("inf")
     best_step: int = -1
     args: dict = field(default_factory=dict)
+    tail: dict = field(default_factory=dict)  # {"start", "lr"} once `start_tail` shortened the schedule
 
 
 def save_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, state: RunState,

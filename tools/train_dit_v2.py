@@ -346,6 +346,9 @@ def main() -> None:
     ap.add_argument("--total-steps", type=int, default=20000, help="schedule length (kept from the checkpoint)")
     ap.add_argument("--extend-to", type=int, default=None,
                     help="lengthen a resumed run's schedule to this many steps (the cosine is recomputed from here)")
+    ap.add_argument("--tail", type=int, default=None, metavar="STEPS",
+                    help="end a resumed run's schedule early: a cosine from its current lr to the floor over STEPS "
+                         "more steps")
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--lr", type=float, default=4e-4)
@@ -448,6 +451,8 @@ def main() -> None:
         if a.extend_to and a.extend_to > st.total:
             C.log(log, f"schedule extended from {st.total} to {a.extend_to} steps")
             st.total = a.extend_to
+        if a.tail:
+            C.log(log, T.start_tail(st, a.tail, a.lr, st.args.get("warmup", 500)))
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
                                                    "vae": str(a.vae), "vae_tag": vae_tag(a.vae),
@@ -521,7 +526,7 @@ def main() -> None:
     ema = None
     while st.step < st.total and not stop.stop and not timer.over():
         for g in opt.param_groups:
-            g["lr"] = T.lr_at_step(st.step, st.total, a.lr, st.args.get("warmup", 500))
+            g["lr"] = T.scheduled_lr(st, a.lr, st.args.get("warmup", 500))
         model.cond.requires_grad_(st.step >= frozen_until)  # no gradient: AdamW leaves it (and its decay) alone
         nv = int(np_rng.integers(1, MAX_VIEWS + 1))
         short = bool(a.half_tokens) and float(np_rng.random()) < a.half_tokens

@@ -220,6 +220,9 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=4e-4)
     ap.add_argument("--extend-to", type=int, default=None,
                     help="lengthen a resumed run's schedule to this many steps (a warm restart of the cosine)")
+    ap.add_argument("--tail", type=int, default=None, metavar="STEPS",
+                    help="end a resumed run's schedule early: a cosine from its current lr to the floor over STEPS "
+                         "more steps")
     ap.add_argument("--warmup", type=int, default=200, help="linear warm-up steps (kept from the checkpoint)")
     ap.add_argument("--kl-weight", type=float, default=1e-5)
     ap.add_argument("--logvar-bias", type=float, default=-8.0)
@@ -279,6 +282,8 @@ def main() -> None:
         if a.extend_to and a.extend_to > st.total:
             C.log(log, f"schedule extended from {st.total} to {a.extend_to} steps")
             st.total = a.extend_to
+        if a.tail:
+            C.log(log, T.start_tail(st, a.tail, a.lr, st.args.get("warmup", 500)))
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
                                                    "init_from": str(a.init_from) if a.init_from else None})
@@ -299,7 +304,7 @@ def main() -> None:
         if st.step % 200 == 0 and data.refresh() != cursor.n:  # more shards: the cursor covers them from the next epoch
             cursor.n = len(data)
         for g in opt.param_groups:
-            g["lr"] = T.lr_at_step(st.step, st.total, a.lr, st.args.get("warmup", 500))
+            g["lr"] = T.scheduled_lr(st, a.lr, st.args.get("warmup", 500))
         mode = np_rng.choice(["full", "partial_half", "partial_T"], p=[0.5, 0.35, 0.15])
         batch = make_batch(data.cat, cursor.take(a.batch), np_rng, mode, a.n_sup, pc, T_)
         sigma = torch.rand(a.batch) * (a.latent_noise / params["scale_factor"]) if a.latent_noise > 0 else None
