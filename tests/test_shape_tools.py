@@ -423,6 +423,42 @@ def test_pair_tokens_reorders_each_set_onto_its_noise():
     assert cost(td.pair_tokens(far, x0)) < cost(far)  # never farther than the order it came in
 
 
+
+def test_a_finer_conditioner_patch_trains_evaluates_and_ships_with_its_own_rays(tmp_path):
+    """`--patch-size 8`: 196 patches per 112 px view instead of 64; the run records it, feeds rays per 8 px patch,
+    the sample benchmark rebuilds its rays for that conditioner, and the shipped folder loads with it."""
+    data = tmp_path / "data"
+    _write_data(data, "train", range(0, 3))
+    _write_data(data, "val", range(0, 2))
+    vae = tmp_path / "vae.pt"
+    _tiny_vae(vae)
+    run, export = tmp_path / "run", tmp_path / "export"
+    cmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--size", "s", "--vae", str(vae), "--total-steps", "1",
+           "--batch", "2", "--val-every", "1", "--val-shapes", "2", "--threads", "1", "--data", str(data),
+           "--run", str(run), "--export", str(export), "--warmup", "1", "--latents", str(tmp_path / "lat")]
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    bad = subprocess.run(cmd + ["--patch-size", "5"], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "--patch-size 5: it must divide the 112 px" in bad.stderr and not run.exists()
+    subprocess.run(cmd + ["--patch-size", "8"], check=True, capture_output=True, env=env)
+    args = torch.load(run / "ckpt.pt", weights_only=False)["run"]["args"]
+    assert args["dino_config"]["patch_size"] == 8 and args["dit_params"]["text_len"] == 4 * (1 + 14 * 14)
+    report = tmp_path / "samples.json"
+    subprocess.run([sys.executable, str(TOOLS / "eval_dit_v2.py"), str(export / "best.pt"), "--vae", str(vae),
+                    "--data", str(data), "--latents", str(tmp_path / "lat"), "--shapes", "1", "--steps", "1",
+                    "--resolution", "16", "--json", str(report)], check=True, capture_output=True, env=env)
+    assert len(json.loads(report.read_text())["exports"][str(export / "best.pt")]["rows"]) == 1
+    shipped = load_tool("ship_tiny").ship_shape_v2(vae, export / "best.pt", tmp_path / "shipped")
+    from rpg_cli.models.hunyuan.loader import from_pretrained
+
+    m = from_pretrained(shipped)
+    assert m.conditioner.patch_size == 8
+    views = td.WorldViews(data, "val").cat
+    imgs, rays, _ = td.view_condition(views, 0, np.arange(2), 8)
+    assert rays.shape == (2, 196, 6)
+    with torch.no_grad():
+        ctx = m.conditioner(imgs[None], rays[None])
+    assert ctx.shape[1] == 2 * (1 + 196)
+
 def test_half_token_steps_train_on_the_pipelines_half_latents_and_the_ema_export_ships(tmp_path):
     """`--half-tokens 1`: every step's targets are T/2-token latents (the first T/2 farthest points, as the
     pipeline's pad/interp encode them), cached beside the full ones and validated; the run's weight EMA then

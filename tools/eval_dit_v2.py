@@ -67,10 +67,11 @@ def raw_views(split_dir: Path) -> dict[int, tuple[np.ndarray, np.ndarray, np.nda
     return out
 
 
-def condition(views: dict, row: int) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """One val row -> images [1, V, 3, S, S], rays [1, V, P, 6], quarter turn j of its relative canonical frame."""
+def condition(views: dict, row: int, patch_size: int = D.DINO_V2["patch_size"]) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """One val row -> images [1, V, 3, S, S], rays [1, V, P, 6] (per `patch_size` patch), quarter turn j of its
+    relative canonical frame."""
     vs = np.asarray([v for v in VIEWS if v < views["imgs"].shape[1]])
-    imgs, rays, j = D.view_condition(views, row, vs)
+    imgs, rays, j = D.view_condition(views, row, vs, patch_size)
     return imgs[None], rays[None], j
 
 
@@ -165,9 +166,10 @@ def main() -> None:
     surf = {int(i): s for i, s in zip(geo.cat["item"], geo.cat["surf"])}
     rows = [r for r in range(len(views.cat["item"])) if int(views.cat["item"][r]) in lat][: a.shapes]
     raw = raw_views(a.data / "val") if a.pad else {}
-    cases, seen = [], {}
+    cases, seen, row_of = [], {}, {}
     for r in rows:
         item = int(views.cat["item"][r])
+        row_of[item] = r
         imgs, rays, j = condition(views.cat, r)
         R = rot_y_quarter(j).numpy()
         gt = subsample(surf[item][:, :3].astype(np.float64) @ R.T, POINTS, seed=0)
@@ -201,6 +203,8 @@ def main() -> None:
         rows_out, rows_uncond, rows_pad, rows_half = [], [], [], []
         rows_path: dict[str, list[dict]] = {str(t0): [] for t0 in starts}
         for n, (item, imgs, rays, j, gt) in enumerate([] if a.no_samples else cases):
+            if cond.patch_size != D.DINO_V2["patch_size"]:  # this export's conditioner: its own patches' rays
+                rays = condition(views.cat, row_of[item], cond.patch_size)[1]
             ctx = cond(imgs, rays).detach()
             noise = torch.randn(lat[item][j].shape, generator=torch.Generator().manual_seed(1000 + n))
             if item in half:  # the pipeline's pad: invert the visible half alone, pad with random tokens, sample

@@ -69,8 +69,10 @@ SIZES: dict[str, dict] = {
 }
 
 
-def dit_params(size: str, vae_params: dict) -> dict:
-    patches = (IMAGE_SIZE // DINO_V2["patch_size"]) ** 2
+def dit_params(size: str, vae_params: dict, patch_size: int = DINO_V2["patch_size"]) -> dict:
+    """The DiT of preset `size` on `vae_params`' tokens, its context the conditioner's: 1 + (S / patch)² tokens of
+    DINO_V2's width per view, MAX_VIEWS views."""
+    patches = (IMAGE_SIZE // patch_size) ** 2
     return dict(input_size=vae_params["num_latents"], in_channels=vae_params["embed_dim"],
                 context_dim=DINO_V2["hidden_size"], mlp_ratio=4.0, norm_type="layer", qk_norm_type="rms",
                 qk_norm=True, text_len=MAX_VIEWS * (1 + patches), qkv_bias=False, with_decoupled_ca=False,
@@ -179,27 +181,30 @@ def latent_table(vae: ShapeVAE, vae_file: Path, scale: float, geo: GeoSurface, c
     return out
 
 
-def view_condition(views: dict, row: int, vs: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """Views `vs` of one row -> images [V, 3, S, S], rays [V, P, 6] in the relative canonical frame of the first
-    view, and the quarter turn j about Y that takes the world there (latent turn j is the matching target)."""
+def view_condition(views: dict, row: int, vs: np.ndarray, patch_size: int = DINO_V2["patch_size"]
+                   ) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Views `vs` of one row -> images [V, 3, S, S], rays [V, P, 6] (one per `patch_size` patch) in the relative
+    canonical frame of the first view, and the quarter turn j about Y that takes the world there (latent turn j is
+    the matching target)."""
     w2c = torch.from_numpy(views["w2c"][row, vs])
     j = (-canonical_yaw_k(camera_centers(w2c[0]))) % 4
     S = torch.eye(4)
     S[:3, :3] = rot_y_quarter(j)
     rays = patch_ray_embedding(torch.from_numpy(views["K"][row, vs]), transform_cameras(w2c, S),
-                               IMAGE_SIZE, IMAGE_SIZE, DINO_V2["patch_size"])
+                               IMAGE_SIZE, IMAGE_SIZE, patch_size)
     return torch.from_numpy(views["imgs"][row, vs].astype(np.float32)), rays, int(j)
 
 
 def sample_condition(views: dict, rows: np.ndarray, lat: dict[int, torch.Tensor], n_views: int,
-                     rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                     rng: np.random.Generator, patch_size: int = DINO_V2["patch_size"]
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """-> images [B, V, 3, S, S], rays [B, V, P, 6], target latents [B, T, C] in the relative canonical frame."""
     imgs, rays, lats = [], [], []
     total = views["imgs"].shape[1]
     for r in rows:
         vs = np.sort(rng.choice(total, n_views, replace=False)) if n_views < total else np.arange(total)
         vs = rng.permutation(vs)
-        img, ray, j = view_condition(views, r, vs)
+        img, ray, j = view_condition(views, r, vs, patch_size)
         imgs.append(img)
         rays.append(ray)
         lats.append(lat[int(views["item"][r])][j].float())
@@ -264,7 +269,7 @@ def validate(dit, cond, views: dict, lat: dict, n: int, bf16: bool, uncond: bool
     losses, losses_u = [], []
     for s0 in range(0, len(rows), 8):
         rr = np.asarray(rows[s0:s0 + 8])
-        imgs, rays, x1 = sample_condition(views, rr, lat, MAX_VIEWS, rng)
+        imgs, rays, x1 = sample_condition(views, rr, lat, MAX_VIEWS, rng, cond.patch_size)
         for t_val in (0.2, 0.5, 0.8):
             x0 = torch.randn(x1.shape, generator=gen)
             target = pair_tokens(x1, x0) if paired else x1
@@ -350,6 +355,9 @@ def main() -> None:
                     help="end a resumed run's schedule early: a cosine from its current lr to the floor over STEPS "
                          "more steps")
     ap.add_argument("--warmup", type=int, default=200)
+    ap.add_argument("--patch-size", type=int, default=DINO_V2["patch_size"],
+                    help="a new run's DINO patch (pixels of the 112 px input): 14 gives 64 patches per view, 8 gives "
+                         "196 (kept from the checkpoint)")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--lr", type=float, default=4e-4)
     ap.add_argument("--cond-dropout", type=float, default=0.1)
@@ -423,7 +431,10 @@ def main() -> None:
             except StartError as e:
                 ap.error(str(e))
         else:
-            params = dit_params(a.size, vx["params"])
+            if a.patch_size < 1 or IMAGE_SIZE % a.patch_size:
+                ap.error(f"--patch-size {a.patch_size}: it must divide the {IMAGE_SIZE} px DINO input")
+            dino = dict(DINO_V2, patch_size=a.patch_size)
+            params = dit_params(a.size, vx["params"], a.patch_size)
         if a.init_from is not None or prev.get("init_from"):
             a.size = prev.get("size") or f"{a.init_from.name} (hidden {params['hidden_size']}, depth {params['depth']})"
     export_dir = a.export or C.RUNS / run.name
@@ -493,7 +504,7 @@ def main() -> None:
     else:
         C.log(log, f"weight EMA starts at step {st.step} (decay {a.ema_decay})")
     if a.init_conditioner is not None and st.args.get("init_conditioner") != str(a.init_conditioner):
-        C.log(log, init_conditioner(model, opt, ema_w, a.init_conditioner))
+        C.log(log, init_conditioner(model, opt, ema_w, a.init_conditioner, dino))
         st.args["init_conditioner"] = str(a.init_conditioner)
         st.args["init_conditioner_step"] = st.step
     frozen_until = st.args.get("init_conditioner_step", 0) + a.freeze_conditioner_steps if a.freeze_conditioner_steps else 0
@@ -530,7 +541,8 @@ def main() -> None:
         model.cond.requires_grad_(st.step >= frozen_until)  # no gradient: AdamW leaves it (and its decay) alone
         nv = int(np_rng.integers(1, MAX_VIEWS + 1))
         short = bool(a.half_tokens) and float(np_rng.random()) < a.half_tokens
-        imgs, rays, x1 = sample_condition(views.cat, rows[cursor.take(a.batch)], lat_half if short else lat, nv, np_rng)
+        imgs, rays, x1 = sample_condition(views.cat, rows[cursor.take(a.batch)], lat_half if short else lat, nv, np_rng,
+                                          model.cond.patch_size)
         x0 = torch.randn(x1.shape, generator=gen)
         if a.pair_tokens:
             x1 = pair_tokens(x1, x0)
@@ -572,12 +584,12 @@ def main() -> None:
     C.log(log, T.stopped_line(st, stop, timer))
 
 
-def init_conditioner(model: Pair, opt: torch.optim.Optimizer, ema_w: T.WeightEMA, path: Path) -> str:
+def init_conditioner(model: Pair, opt: torch.optim.Optimizer, ema_w: T.WeightEMA, path: Path, dino: dict) -> str:
     """Load a pretrained conditioner into `model.cond`; its parameters' AdamW moments are dropped (they belong
     to the old weights) and their weight-EMA entries restart at the new weights. -> a log line."""
     px = torch.load(path, weights_only=False)
-    if px.get("dino_config") != DINO_V2:
-        raise SystemExit(f"{path}: conditioner config {px.get('dino_config')} is not this trainer's {DINO_V2}")
+    if px.get("dino_config") != dino:
+        raise SystemExit(f"{path}: conditioner config {px.get('dino_config')} is not this run's {dino}")
     model.cond.load_state_dict(px["conditioner"])
     for p in model.cond.parameters():
         opt.state.pop(p, None)
