@@ -424,19 +424,25 @@ def test_pair_tokens_reorders_each_set_onto_its_noise():
 
 
 
-def test_a_finer_conditioner_patch_trains_evaluates_and_ships_with_its_own_rays(tmp_path):
-    """`--patch-size 8`: 196 patches per 112 px view instead of 64; the run records it, feeds rays per 8 px patch,
-    the sample benchmark rebuilds its rays for that conditioner, and the shipped folder loads with it."""
+def _small_dit_run(tmp_path: Path, steps: int):
+    """Three train and two val shapes, a tiny VAE and the DiT trainer's command for a `steps`-step s run that
+    validates at its end -> (data, vae, run, export, cmd, env)."""
     data = tmp_path / "data"
     _write_data(data, "train", range(0, 3))
     _write_data(data, "val", range(0, 2))
     vae = tmp_path / "vae.pt"
     _tiny_vae(vae)
     run, export = tmp_path / "run", tmp_path / "export"
-    cmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--size", "s", "--vae", str(vae), "--total-steps", "1",
-           "--batch", "2", "--val-every", "1", "--val-shapes", "2", "--threads", "1", "--data", str(data),
-           "--run", str(run), "--export", str(export), "--warmup", "1", "--latents", str(tmp_path / "lat")]
-    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    cmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--size", "s", "--vae", str(vae), "--total-steps",
+           str(steps), "--batch", "2", "--val-every", str(steps), "--val-shapes", "2", "--threads", "1", "--data",
+           str(data), "--run", str(run), "--export", str(export), "--warmup", "1", "--latents", str(tmp_path / "lat")]
+    return data, vae, run, export, cmd, {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+
+
+def test_a_finer_conditioner_patch_trains_evaluates_and_ships_with_its_own_rays(tmp_path):
+    """`--patch-size 8`: 196 patches per 112 px view instead of 64; the run records it, feeds rays per 8 px patch,
+    the sample benchmark rebuilds its rays for that conditioner, and the shipped folder loads with it."""
+    data, vae, run, export, cmd, env = _small_dit_run(tmp_path, steps=1)
     bad = subprocess.run(cmd + ["--patch-size", "5"], capture_output=True, text=True, env=env)
     assert bad.returncode == 2 and "--patch-size 5: it must divide the 112 px" in bad.stderr and not run.exists()
     subprocess.run(cmd + ["--patch-size", "8"], check=True, capture_output=True, env=env)
@@ -463,17 +469,8 @@ def test_half_token_steps_train_on_the_pipelines_half_latents_and_the_ema_export
     """`--half-tokens 1`: every step's targets are T/2-token latents (the first T/2 farthest points, as the
     pipeline's pad/interp encode them), cached beside the full ones and validated; the run's weight EMA then
     exports (tools/export_dit_ema.py) with the lineage that shipping records."""
-    data = tmp_path / "data"
-    _write_data(data, "train", range(0, 3))
-    _write_data(data, "val", range(0, 2))
-    vae = tmp_path / "vae.pt"
-    _tiny_vae(vae)
-    run, export = tmp_path / "run", tmp_path / "export"
-    cmd = [sys.executable, str(TOOLS / "train_dit_v2.py"), "--size", "s", "--vae", str(vae), "--total-steps", "2",
-           "--batch", "2", "--val-every", "2", "--val-shapes", "2", "--threads", "1", "--data", str(data),
-           "--run", str(run), "--export", str(export), "--warmup", "1", "--latents", str(tmp_path / "lat"),
-           "--half-tokens", "1", "--pair-tokens"]
-    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    data, vae, run, export, cmd, env = _small_dit_run(tmp_path, steps=2)
+    cmd += ["--half-tokens", "1", "--pair-tokens"]
     subprocess.run(cmd, check=True, capture_output=True, env=env)
     half_dir = tmp_path / "lat" / "train" / f"{td.vae_tag(vae)}-t8"
     blob = torch.load(next(half_dir.glob("lat_*.pt")), weights_only=True)
