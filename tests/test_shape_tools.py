@@ -270,6 +270,8 @@ def test_vae_trainer_runs_resumes_extends_tails_and_exports(tmp_path):
     log = (export / "train.log").read_text()
     assert "resumed at step 2" in log and "extended from 2 to 3" in log
     assert torch.load(run / "ckpt.pt", weights_only=False)["run"]["step"] == 3
+    bad = subprocess.run(cmd + ["--tail", "0"], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "--tail 0: a tail is at least one step" in bad.stderr and "Traceback" not in bad.stderr
     subprocess.run(cmd + ["--tail", "1"], check=True, capture_output=True, env=env)  # one more step, to the floor
     ck = torch.load(run / "ckpt.pt", weights_only=False)
     assert ck["run"]["step"] == 4 and ck["run"]["total"] == 4 and ck["run"]["tail"]["start"] == 3

@@ -404,6 +404,8 @@ def main() -> None:
     ap.add_argument("--prepare-views", action="store_true", help="only build the DINO-input caches, then exit")
     ap.add_argument("--prepare", action="store_true", help="only build the DINO-input and latent caches, then exit")
     a = ap.parse_args()
+    if a.tail is not None and a.tail < 1:
+        ap.error(f"--tail {a.tail}: a tail is at least one step")
     if a.new_latent_space and a.init_from is None:
         ap.error("--new-latent-space: only with --init-from")
     if a.half_tokens is not None and not 0.0 <= a.half_tokens <= 1.0:
@@ -462,7 +464,7 @@ def main() -> None:
         if a.extend_to and a.extend_to > st.total:
             C.log(log, f"schedule extended from {st.total} to {a.extend_to} steps")
             st.total = a.extend_to
-        if a.tail:
+        if a.tail is not None:
             C.log(log, T.start_tail(st, a.tail, a.lr, st.args.get("warmup", 500)))
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),

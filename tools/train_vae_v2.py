@@ -245,6 +245,8 @@ def main() -> None:
                     help="train the decoder side only (post_kl, transformer, geo_decoder): the latent space, hence "
                          "any DiT trained on it and the scale_factor, stays as it was (the run keeps it)")
     a = ap.parse_args()
+    if a.tail is not None and a.tail < 1:
+        ap.error(f"--tail {a.tail}: a tail is at least one step")
     if a.latent_noise > 0 and not (a.freeze_encoder and a.init_from is not None):
         # its units are a shipped DiT's, and a trained encoder would just grow its latents past the noise
         ap.error("--latent-noise needs --init-from WEIGHTS --freeze-encoder (a decoder for that folder's DiT)")
@@ -282,7 +284,7 @@ def main() -> None:
         if a.extend_to and a.extend_to > st.total:
             C.log(log, f"schedule extended from {st.total} to {a.extend_to} steps")
             st.total = a.extend_to
-        if a.tail:
+        if a.tail is not None:
             C.log(log, T.start_tail(st, a.tail, a.lr, st.args.get("warmup", 500)))
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
