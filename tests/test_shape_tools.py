@@ -807,3 +807,66 @@ def test_a_dit_run_from_a_shipped_model_starts_at_its_weights_in_its_latent_spac
     assert res.returncode == 2 and "not a tools/train_dit_v2.py export" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "refused").exists()
     assert not (tmp_path / "r2").exists()
+
+
+def test_a_patch_embedding_cut_finer_gives_the_old_tokens_of_every_patch_the_resize_keeps():
+    """`repatched_embedding`: w' = pinv(Bᵀ) w, so <x, w> = <B x, w'> for every 14 px patch x in the span B keeps
+    (x = Bᵀ y); at the same patch it is a copy. `repatched_positions`: the CLS entry kept, a constant grid stays
+    constant, the same side is the identity."""
+    import torch.nn.functional as F
+
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(6, 3, 14, 14, generator=g, dtype=torch.float64)
+    w8 = td.repatched_embedding(w, 8)
+    assert w8.shape == (6, 3, 8, 8) and torch.equal(td.repatched_embedding(w, 14), w)
+    eye = torch.eye(196, dtype=torch.float64).reshape(196, 1, 14, 14)
+    b = F.interpolate(eye, size=(8, 8), mode="bilinear", align_corners=False, antialias=True).reshape(196, 64).T
+    x = (b.T @ torch.randn(64, 3 * 5, generator=g, dtype=torch.float64)).T.reshape(5, 3, 14, 14)
+    small = F.interpolate(x, size=(8, 8), mode="bilinear", align_corners=False, antialias=True)
+    old = F.conv2d(x, w, stride=14).flatten()
+    new = F.conv2d(small, w8, stride=8).flatten()
+    assert torch.allclose(old, new, atol=1e-8 * float(old.abs().max()))
+    assert not torch.allclose(F.conv2d(small, w[:, :, :8, :8], stride=8).flatten(), old, atol=1e-2)  # not a crop
+    pos = torch.randn(1, 65, 4, generator=g)
+    assert torch.equal(td.repatched_positions(pos, 8), pos)
+    flat = torch.cat([pos[:, :1], torch.full((1, 64, 4), 0.3)], 1)
+    out = td.repatched_positions(flat, 14)
+    assert out.shape == (1, 197, 4) and torch.equal(out[:, :1], pos[:, :1])
+    assert torch.allclose(out[:, 1:], torch.full((1, 196, 4), 0.3), atol=1e-6)
+
+
+def test_a_shipped_pair_forked_to_a_finer_patch_keeps_its_dit_and_resizes_its_patch_embedding(tmp_path):
+    """`--init-from FOLDER --patch-size 8`: the run records the 8 px conditioner and the DiT context of 4 x 197
+    tokens, starts at FOLDER's weights but for the two resized embeddings, and ships a model whose conditioner
+    reads 196 patches per view."""
+    from rpg_cli.models.hunyuan.loader import from_pretrained
+
+    base = tmp_path / "base"
+    _tiny_shipped(base)
+    vae = tmp_path / "vae_dec.pt"
+    _vae_export_of(base, vae, decoder_shift=0.0)
+    data = tmp_path / "data"
+    _write_data(data, "train", range(0, 3))
+    _write_data(data, "val", range(0, 2))
+    run, export = tmp_path / "run", tmp_path / "export"
+    res = subprocess.run([sys.executable, str(TOOLS / "train_dit_v2.py"), "--vae", str(vae), "--batch", "2",
+                          "--val-every", "1", "--val-shapes", "2", "--threads", "1", "--data", str(data), "--run",
+                          str(run), "--export", str(export), "--warmup", "1", "--latents", str(tmp_path / "lat"),
+                          "--init-from", str(base), "--patch-size", "8", "--total-steps", "1", "--lr", "1e-12"],
+                         capture_output=True, text=True, env={"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"})
+    assert res.returncode == 0, res.stderr
+    args = torch.load(run / "ckpt.pt", weights_only=False)["run"]["args"]
+    assert args["dino_config"]["patch_size"] == 8 and args["dit_params"]["text_len"] == 4 * 197
+    state = torch.load(run / "ckpt.pt", weights_only=False)["model"]
+    before = from_pretrained(base)
+    emb = "cond.main_image_encoder.model.embeddings."
+    start = {**{f"dit.{k}": v for k, v in before.dit.state_dict().items()},
+             **{f"cond.{k}": v for k, v in before.conditioner.state_dict().items()}}
+    resized = {emb + "patch_embeddings.projection.weight", emb + "position_embeddings"}
+    assert state[emb + "patch_embeddings.projection.weight"].shape[-2:] == (8, 8)
+    assert state[emb + "position_embeddings"].shape[1] == 197
+    assert max((state[k] - v).abs().max().item() for k, v in start.items() if k not in resized) < 1e-6
+    m = from_pretrained(load_tool("ship_tiny").ship_shape_v2(vae, export / "best.pt", tmp_path / "shipped"))
+    imgs, rays, _ = td.view_condition(td.WorldViews(data, "val").cat, 0, np.arange(2), 8)
+    with torch.no_grad():
+        assert m.conditioner(imgs[None], rays[None]).shape[1] == 2 * (1 + 196)

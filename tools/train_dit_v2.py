@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import tiny_common as C  # noqa: E402
@@ -293,9 +294,38 @@ class StartError(ValueError):
     """`--init-from` cannot start this run (a folder that is not a usable shape model, or a VAE of another space)."""
 
 
-def shipped_start(folder: Path, vx: dict, new_space: bool = False) -> tuple[dict, dict, dict[str, torch.Tensor]]:
+def repatched_embedding(weight: torch.Tensor, patch: int) -> torch.Tensor:
+    """A patch embedding `[D, C, p, p]` for `patch` px patches whose tokens of a patch resized to p px equal the
+    old ones (FlexiViT's pseudo-inverse resize): with B the bilinear resize p -> `patch` (antialiased when
+    smaller) as a matrix, w' = pinv(Bᵀ) w, so that <x, w> = <B x, w'> for every patch x B preserves exactly."""
+    d, c, p, _ = weight.shape
+    if patch == p:
+        return weight.clone()
+    basis = torch.eye(p * p, dtype=torch.float64).reshape(p * p, 1, p, p)
+    resized = F.interpolate(basis, size=(patch, patch), mode="bilinear", align_corners=False, antialias=patch < p)
+    b = resized.reshape(p * p, patch * patch).T  # [patch², p²]: x' = B x
+    w = weight.double().reshape(d * c, p * p).T  # [p², D·C]
+    return (torch.linalg.pinv(b.T) @ w).T.reshape(d, c, patch, patch).to(weight.dtype)
+
+
+def repatched_positions(pos: torch.Tensor, side: int) -> torch.Tensor:
+    """Position embeddings `[1, 1 + s², D]` resampled bicubically to a `side` x `side` grid (the rule of
+    `Dinov2Embeddings.interpolate_pos_encoding`, so a model given the new grid's image sees what it did)."""
+    n, dim = pos.shape[1] - 1, pos.shape[-1]
+    s = int(round(n**0.5))
+    grid = pos[:, 1:].reshape(1, s, s, dim).permute(0, 3, 1, 2).float()
+    grid = F.interpolate(grid, size=(side, side), mode="bicubic", align_corners=False)
+    return torch.cat([pos[:, :1].float(), grid.permute(0, 2, 3, 1).reshape(1, side * side, dim)], 1).to(pos.dtype)
+
+
+def shipped_start(folder: Path, vx: dict, new_space: bool = False, patch_size: int | None = None
+                  ) -> tuple[dict, dict, dict[str, torch.Tensor]]:
     """A shipped shape model (official layout, e.g. src/rpg_cli/weights/rpg-tiny) as the start of a new run:
     -> (its DiT params, its DINO config, a `Pair` state dict of its DiT and conditioner).
+
+    `patch_size` other than the folder's cuts the conditioner's views finer (or coarser): its patch embedding is
+    resized by `repatched_embedding`, its position embeddings by `repatched_positions`, and the DiT's context
+    length follows; everything else carries over as it is.
 
     By default the run fine-tunes that pair in its own latent space, so the `--vae` export `vx` must encode
     exactly as the folder's VAE does (encoder side and scale_factor equal to the bit; a `train_vae_v2.py
@@ -332,6 +362,14 @@ def shipped_start(folder: Path, vx: dict, new_space: bool = False) -> tuple[dict
                              f"--init-from {folder} --freeze-encoder)")
     state = {f"dit.{k}": v.detach().float().clone() for k, v in m.dit.state_dict().items()}
     state.update({f"cond.{k}": v.detach().float().clone() for k, v in m.conditioner.state_dict().items()})
+    if patch_size is not None and patch_size != dino["patch_size"]:
+        emb = "cond.main_image_encoder.model.embeddings."
+        state[emb + "patch_embeddings.projection.weight"] = repatched_embedding(
+            state[emb + "patch_embeddings.projection.weight"], patch_size)
+        state[emb + "position_embeddings"] = repatched_positions(state[emb + "position_embeddings"],
+                                                                 IMAGE_SIZE // patch_size)
+        dino = dict(dino, patch_size=patch_size)
+        params = dict(params, text_len=MAX_VIEWS * (1 + (IMAGE_SIZE // patch_size) ** 2))
     return params, dino, state
 
 
@@ -424,17 +462,18 @@ def main() -> None:
         if a.init_from is not None and ckpt.exists() and prev.get("init_from") != str(a.init_from):
             ap.error(f"--init-from: {run} already holds a run (from {prev.get('init_from') or 'scratch'}); a run is "
                      "initialised once, when it begins")
+        if a.patch_size < 1 or IMAGE_SIZE % a.patch_size:
+            ap.error(f"--patch-size {a.patch_size}: it must divide the {IMAGE_SIZE} px DINO input")
         if prev.get("dit_params"):  # the architecture the run recorded when it began (and its size's name)
             params, dino = prev["dit_params"], prev["dino_config"]
             a.size = prev.get("size") or a.size
         elif a.init_from is not None:
             try:
-                params, dino, start = shipped_start(a.init_from, vx, new_space=a.new_latent_space)
+                params, dino, start = shipped_start(a.init_from, vx, new_space=a.new_latent_space,
+                                                    patch_size=a.patch_size)
             except StartError as e:
                 ap.error(str(e))
         else:
-            if a.patch_size < 1 or IMAGE_SIZE % a.patch_size:
-                ap.error(f"--patch-size {a.patch_size}: it must divide the {IMAGE_SIZE} px DINO input")
             dino = dict(DINO_V2, patch_size=a.patch_size)
             params = dit_params(a.size, vx["params"], a.patch_size)
         if a.init_from is not None or prev.get("init_from"):
