@@ -319,8 +319,8 @@ def draw_curve(history: list[dict], path: Path, title: str, keys: tuple[str, ...
 class ShardSet:
     """The `<kind>_*.npz` shards of one split (tools/make_world_data.py) in memory, in plan-item order.
 
-    `cat[key]` holds every loaded item stacked on axis 0 (`limit`: only the shards that start below that
-    plan item); `refresh()` picks up shards written since
+    `cat[key]` holds every loaded item stacked on axis 0, once (no per-shard copies are kept; `limit`: only the
+    shards that start below that plan item); `refresh()` picks up shards written since
     (a shard still being written is skipped until it is complete). Subclasses say which arrays to keep
     and how (`arrays(npz) -> dict`); every dict must include `item`.
     """
@@ -331,7 +331,6 @@ class ShardSet:
         self.dir = Path(root) / split
         self.limit = limit  # only shards whose first plan item is below this
         self.files: list[Path] = []
-        self.parts: dict[str, list[np.ndarray]] = {}
         self.cat: dict[str, np.ndarray] = {}
         self.refresh()
 
@@ -341,6 +340,7 @@ class ShardSet:
     def refresh(self) -> int:
         new = sorted(p for p in self.dir.glob(f"{self.kind}_*.npz") if p not in self.files and (
             self.limit is None or int(p.stem.split("_")[-1]) < self.limit))
+        parts: dict[str, list[np.ndarray]] = {k: [v] for k, v in self.cat.items()}  # what is loaded comes first
         for p in new:
             try:
                 with np.load(p) as d:
@@ -349,10 +349,12 @@ class ShardSet:
                 continue
             self.files.append(p)
             for k, v in arrays.items():
-                self.parts.setdefault(k, []).append(v)
-        if new and self.parts.get("item"):  # plan order; an item in two shards (other shard sizes) kept once
-            _, order = np.unique(np.concatenate(self.parts["item"]), return_index=True)
-            self.cat = {k: np.concatenate(v)[order] for k, v in self.parts.items()}
+                parts.setdefault(k, []).append(v)
+        if len(parts.get("item", [])) > (1 if self.cat else 0):  # plan order; an item in two shards kept once
+            _, order = np.unique(np.concatenate(parts["item"]), return_index=True)
+            self.cat = {}  # one copy in memory: the old arrays go as the new ones are built
+            for k in list(parts):
+                self.cat[k] = np.concatenate(parts.pop(k))[order]
         return len(self)
 
     def __len__(self) -> int:

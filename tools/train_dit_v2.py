@@ -513,8 +513,10 @@ def main() -> None:
         if a.init_from is not None:
             C.log(log, f"starting from {a.init_from}'s DiT and conditioner")
     views, val_views = WorldViews(a.data, "train", a.max_items), WorldViews(a.data, "val")
-    geo, val_geo = GeoSurface(a.data, "train"), GeoSurface(a.data, "val")
     with_views = set(views.cat["item"].tolist()) if len(views) else set()
+    # only the geometry of shapes with renders (the world's renders lag its geometry: 5,100 of 20,000 shapes)
+    geo = GeoSurface(a.data, "train", limit=max(with_views, default=-1) + 1)
+    val_geo = GeoSurface(a.data, "val")
     lat = latent_table(vae, a.vae, scale, geo, a.latents / "train", bf16, log, with_views)
     val_with_views = set(val_views.cat["item"][: a.val_shapes].tolist()) if len(val_views) else set()
     val_lat = latent_table(vae, a.vae, scale, val_geo, a.latents / "val", bf16, log, val_with_views)
@@ -526,7 +528,7 @@ def main() -> None:
         lat_half = latent_table(vae, a.vae, scale, geo, a.latents / "train", bf16, log, with_views, tokens=half)
         val_lat_half = latent_table(vae, a.vae, scale, val_geo, a.latents / "val", bf16, log, val_with_views,
                                     tokens=half)
-    del vae
+    del vae, geo, val_geo  # the surfaces were only needed for the latents
     if a.prepare:
         C.log(log, f"prepared: {len(lat)} train and {len(val_lat)} val shapes' latents")
         return
