@@ -441,6 +441,26 @@ def _small_dit_run(tmp_path: Path, steps: int):
     return data, vae, run, export, cmd, {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
 
 
+def test_the_dit_trainer_resumed_without_lr_keeps_the_rate_the_run_was_started_with(tmp_path):
+    """A run started at --lr 1e-3 and extended without --lr trains on at 1e-3 (the trainer's default used to
+    win: 4e-4); a later --lr is recorded and kept. One warm-up step: the base rate at steps 0 and 1 (the cosine's
+    start), 0.525 of it at step 2 of 3 (halfway down to the floor 0.05)."""
+    data, vae, run, export, cmd, env = _small_dit_run(tmp_path, steps=1)
+
+    def rate() -> tuple[float, float]:
+        ckpt = torch.load(run / "ckpt.pt", weights_only=False)
+        opt = torch.load(run / "optim.pt", weights_only=False)["opt"]
+        return ckpt["run"]["args"]["lr"], opt["param_groups"][0]["lr"]
+
+    subprocess.run(cmd + ["--lr", "1e-3"], check=True, capture_output=True, env=env)
+    assert rate() == (pytest.approx(1e-3), pytest.approx(1e-3))
+    subprocess.run(cmd + ["--extend-to", "2"], check=True, capture_output=True, env=env)
+    assert rate() == (pytest.approx(1e-3), pytest.approx(1e-3))
+    subprocess.run(cmd + ["--extend-to", "3", "--lr", "2e-4"], check=True, capture_output=True, env=env)
+    assert rate() == (pytest.approx(2e-4), pytest.approx(0.525 * 2e-4))
+    assert "base lr 0.001 -> 0.0002 (--lr)" in (export / "train.log").read_text()
+
+
 def test_a_finer_conditioner_patch_trains_evaluates_and_ships_with_its_own_rays(tmp_path):
     """`--patch-size 8`: 196 patches per 112 px view instead of 64; the run records it, feeds rays per 8 px patch,
     the sample benchmark rebuilds its rays for that conditioner, and the shipped folder loads with it."""

@@ -20,6 +20,17 @@ def test_schedule_warms_up_then_decays_to_the_floor():
 
 
 
+def test_a_resumed_run_keeps_its_own_learning_rate_unless_one_is_given():
+    new = T.RunState(args={"lr": None})
+    assert T.sitting_lr(None, new) == (T.DEFAULT_LR, None) and new.args["lr"] == T.DEFAULT_LR  # a new run: default
+    run = T.RunState(args={"lr": 1e-4})
+    assert T.sitting_lr(None, run) == (1e-4, None) and run.args["lr"] == 1e-4  # resumed without --lr: its own
+    lr, note = T.sitting_lr(3e-5, run)
+    assert lr == 3e-5 and run.args["lr"] == 3e-5 and "0.0001 -> 3e-05" in note  # given: it wins and is recorded
+    assert T.sitting_lr(None, run) == (3e-5, None)  # so the next sitting keeps it
+    assert T.sitting_lr(None, T.RunState()) == (T.DEFAULT_LR, None)  # a run from before the option recorded none
+
+
 def test_a_tail_anneals_from_the_current_rate_to_the_floor_without_a_jump():
     st = T.RunState(step=300, total=1000)
     before = T.scheduled_lr(st, 1.0, warmup=100)

@@ -181,7 +181,8 @@ def main() -> None:
     ap.add_argument("--total-steps", type=int, default=6000)
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--batch", type=int, default=16)
-    ap.add_argument("--lr", type=float, default=4e-4)
+    ap.add_argument("--lr", type=float, default=None,
+                    help="base learning rate: a new run 4e-4; a resumed run keeps its own unless given (then recorded)")
     ap.add_argument("--near", type=int, default=1024, help="near-surface points per shape and step")
     ap.add_argument("--vol", type=int, default=512, help="uniform volume points per shape and step")
     ap.add_argument("--head", choices=("latent", "point"), default="latent", help="the pretext head (module doc)")
@@ -208,11 +209,14 @@ def main() -> None:
     head = (LatentHead(vae.config.num_latents, vae.config.embed_dim, cond.context_dim, a.head_layers)
             if a.head == "latent" else PointHead(cond.context_dim, a.head_layers))
     model = ConditionerPretrain(cond, head)
-    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.01)
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr or T.DEFAULT_LR, weight_decay=0.01)
     np_rng = np.random.default_rng(a.seed)
     ckpt = a.run / "ckpt.pt"
     if ckpt.exists():
         st = T.load_checkpoint(ckpt, model, opt, np_rng)
+        a.lr, note = T.sitting_lr(a.lr, st)
+        if note:
+            C.log(log, note)
         C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
         if st.args.get("head", "latent") != a.head:
             raise SystemExit(f"{ckpt}: a --head {st.args.get('head', 'latent')} run, not --head {a.head}")
@@ -221,6 +225,7 @@ def main() -> None:
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(a.run),
                                                    "vae": str(a.vae), "vae_tag": D.vae_tag(a.vae)})
+        a.lr, _ = T.sitting_lr(a.lr, st)
     views, val_views = D.WorldViews(a.data, "train"), D.WorldViews(a.data, "val")
     geo, val_geo = GeoSDF(a.data, "train"), GeoSDF(a.data, "val")
     geo_row = {int(i): r for r, i in enumerate(geo.cat["item"])}

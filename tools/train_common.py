@@ -54,6 +54,23 @@ def scheduled_lr(state: "RunState", base: float, warmup: int = 500, floor: float
     return end + (lr0 - end) * 0.5 * (1 + math.cos(math.pi * p))
 
 
+DEFAULT_LR = 4e-4
+
+
+def sitting_lr(given: float | None, state: "RunState", default: float = DEFAULT_LR) -> tuple[float, str | None]:
+    """The base learning rate of this sitting and, when it changes the run's, the line to log. A rate given on
+    the command line wins and is recorded in the run's arguments, so the next sitting keeps it; without one a
+    resumed run keeps its own (the last sitting's), and a run that recorded none gets `default`. (A trainer's
+    `--lr` default used to be 4e-4 whatever the run had: a run started at 1e-4 and resumed without `--lr`
+    jumped to 4e-4.)"""
+    own = state.args.get("lr")
+    lr = float(given if given is not None else own if own is not None else default)
+    state.args["lr"] = lr
+    if own is not None and float(own) != lr:
+        return lr, f"base lr {float(own):.3g} -> {lr:.3g} (--lr)"
+    return lr, None
+
+
 def start_tail(state: "RunState", steps: int, base: float, warmup: int = 500, floor: float = 0.05) -> str:
     """Shorten a resumed run's schedule: from the current step, anneal for `steps` more steps, continuously
     from the rate it has now (no jump), to the floor. Returns the line to log."""

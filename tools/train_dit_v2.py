@@ -397,7 +397,8 @@ def main() -> None:
                     help="a new run's DINO patch (pixels of the 112 px input): 14 gives 64 patches per view, 8 gives "
                          "196 (kept from the checkpoint)")
     ap.add_argument("--batch", type=int, default=16)
-    ap.add_argument("--lr", type=float, default=4e-4)
+    ap.add_argument("--lr", type=float, default=None,
+                    help="base learning rate: a new run 4e-4; a resumed run keeps its own unless given (then recorded)")
     ap.add_argument("--cond-dropout", type=float, default=0.1)
     ap.add_argument("--val-every", type=int, default=200)
     ap.add_argument("--val-shapes", type=int, default=48)
@@ -493,10 +494,13 @@ def main() -> None:
     model = Pair(ShapeDiT(**params), MultiViewConditioner(dino, multiview=True))
     if start is not None:
         model.load_state_dict(start)
-    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.01)
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr or T.DEFAULT_LR, weight_decay=0.01)
     np_rng = np.random.default_rng(a.seed)
     if ckpt.exists():
         st = T.load_checkpoint(ckpt, model, opt, np_rng)
+        a.lr, note = T.sitting_lr(a.lr, st)
+        if note:
+            C.log(log, note)
         C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
         if st.args.get("vae_tag") != vae_tag(a.vae):
             raise SystemExit(f"{ckpt}: trained on VAE {st.args.get('vae_tag')}, but {a.vae} is {vae_tag(a.vae)}")
@@ -510,6 +514,7 @@ def main() -> None:
                                                    "vae": str(a.vae), "vae_tag": vae_tag(a.vae),
                                                    "init_from": str(a.init_from) if a.init_from else None,
                                                    "dit_params": params, "dino_config": dino})
+        a.lr, _ = T.sitting_lr(a.lr, st)
         if a.init_from is not None:
             C.log(log, f"starting from {a.init_from}'s DiT and conditioner")
     views, val_views = WorldViews(a.data, "train", a.max_items), WorldViews(a.data, "val")

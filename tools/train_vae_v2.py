@@ -217,7 +217,8 @@ def main() -> None:
     ap.add_argument("--total-steps", type=int, default=40000, help="schedule length (kept from the checkpoint)")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--n-sup", type=int, default=4096)
-    ap.add_argument("--lr", type=float, default=4e-4)
+    ap.add_argument("--lr", type=float, default=None,
+                    help="base learning rate: a new run 4e-4; a resumed run keeps its own unless given (then recorded)")
     ap.add_argument("--extend-to", type=int, default=None,
                     help="lengthen a resumed run's schedule to this many steps (a warm restart of the cosine)")
     ap.add_argument("--tail", type=int, default=None, metavar="STEPS",
@@ -274,12 +275,15 @@ def main() -> None:
         a.latent_noise = float(kept.get("latent_noise", 0.0))
     vae, params = make_vae(a)
     trained = decoder_parameters(vae) if a.freeze_encoder else list(vae.parameters())
-    opt = torch.optim.AdamW(trained, lr=a.lr, weight_decay=0.0)
+    opt = torch.optim.AdamW(trained, lr=a.lr or T.DEFAULT_LR, weight_decay=0.0)
     np_rng = np.random.default_rng(a.seed)
     title = f"ShapeVAE v2-{a.size}: L1 to clamp(10 sdf)" if a.init_from is None else (
         f"ShapeVAE from {a.init_from.name}{' (decoder only)' if a.freeze_encoder else ''}: L1 to clamp(10 sdf)")
     if ckpt.exists():
         st = T.load_checkpoint(ckpt, vae, opt, np_rng)
+        a.lr, note = T.sitting_lr(a.lr, st)
+        if note:
+            C.log(log, note)
         C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
         if a.extend_to and a.extend_to > st.total:
             C.log(log, f"schedule extended from {st.total} to {a.extend_to} steps")
@@ -289,6 +293,7 @@ def main() -> None:
     else:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
                                                    "init_from": str(a.init_from) if a.init_from else None})
+        a.lr, _ = T.sitting_lr(a.lr, st)
     data, val = WorldGeo(a.data, "train"), WorldGeo(a.data, "val")
     while len(data) < a.batch:
         time.sleep(20)

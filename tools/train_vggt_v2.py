@@ -465,7 +465,8 @@ def main() -> None:
     ap.add_argument("--total-steps", type=int, default=30000, help="schedule length (kept from the checkpoint)")
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--views", default="1-6", help="views per sample, drawn per batch (A-B)")
-    ap.add_argument("--lr", type=float, default=4e-4)
+    ap.add_argument("--lr", type=float, default=None,
+                    help="base learning rate: a new run 4e-4; a resumed run keeps its own unless given (then recorded)")
     ap.add_argument("--warmup", type=int, default=500)
     ap.add_argument("--weight-decay", type=float, default=0.01)
     ap.add_argument("--val-every", type=int, default=250)
@@ -495,11 +496,14 @@ def main() -> None:
     config = copy.deepcopy(PRESETS[a.size])
     model = VGGT.from_config(config)
     model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=a.weight_decay)
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr or T.DEFAULT_LR, weight_decay=a.weight_decay)
     np_rng = np.random.default_rng(a.seed)
     ckpt = run / "ckpt.pt"
     if ckpt.exists():
         st = T.load_checkpoint(ckpt, model, opt, np_rng)
+        a.lr, note = T.sitting_lr(a.lr, st)
+        if note:
+            C.log(log, note)
         C.log(log, f"resumed at step {st.step} ({st.elapsed:.0f} s trained)")
         a.distance = a.distance or st.args.get("distance", "absolute")
         st.args["distance"] = a.distance
@@ -507,6 +511,7 @@ def main() -> None:
         st = T.RunState(total=a.total_steps, args={**vars(a), "data": str(a.data), "run": str(run),
                                                    "init_from": str(a.init_from) if a.init_from else None,
                                                    "distance": a.distance or "absolute"})
+        a.lr, _ = T.sitting_lr(a.lr, st)
         a.distance = st.args["distance"]
         if a.init_from is not None:
             got, total = init_from(model, a.init_from)
