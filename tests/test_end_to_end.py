@@ -57,9 +57,14 @@ def test_reconstructions_are_close_to_the_ground_truth(metrics):
     # Silhouette cameras searched on masks cut 4x finer (solver version 5): car 0.887, chair 0.912, lamp 0.975, vase
     # 0.994 (mean 0.942, min 0.887, CD 0.039 at seed 0; over seeds 0 / 3 / 6 0.907 / 0.836 / 0.0447, seed means
     # 0.942 / 0.909 / 0.870, lowest minimum 0.785). Hence mean F 0.90 -> 0.91 and CD 0.048 -> 0.046; the minimum stays.
+    # Six candidates instead of three (`rpg.candidates: 6`; seeds S ... S + 5, a superset of the three): car 0.887,
+    # chair 0.916, lamp 0.971, vase 0.997 (mean 0.943, min 0.887, CD 0.0389 at seed 0; over seeds 0 / 6 / 12
+    # `python tools/bench_e2e.py --seeds 0,6,12` 0.931 / 0.865 / 0.0399 against three's 0.909 / 0.836 / 0.0438,
+    # seed means 0.943 / 0.931 / 0.919, lowest minimum 0.850). Hence mean F 0.91 -> 0.92, min F 0.80 -> 0.82 and
+    # CD 0.046 -> 0.044.
     # A blob or a mis-wired stage (e.g. guidance 5, cameras in the wrong frame) scores F ≈ 0.3-0.5.
     f = {k: m["fscore"] for k, m in metrics.items()}
     cd = {k: m["chamfer_l1"] for k, m in metrics.items()}
-    assert sum(f.values()) / len(f) >= 0.91, f
-    assert min(f.values()) >= 0.80, f
-    assert sum(cd.values()) / len(cd) < 0.046, cd
+    assert sum(f.values()) / len(f) >= 0.92, f
+    assert min(f.values()) >= 0.82, f
+    assert sum(cd.values()) / len(cd) < 0.044, cd

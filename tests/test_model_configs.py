@@ -33,13 +33,13 @@ def test_decode_band_number_null_or_refused(tmp_path):
 def test_candidates_recorded_defaulted_or_refused(tmp_path):
     from rpg_cli.pipeline import RunParams, recommended_candidates
 
-    assert read_shape_config(str(SHIPPED.parent)).candidates == 3  # rpg-tiny chooses among 3 samples
+    assert read_shape_config(str(SHIPPED.parent)).candidates == 6  # rpg-tiny chooses among 6 samples
     one = folder_with(tmp_path, "a")
     cfg = yaml.safe_load((Path(one) / SHAPE_SUBFOLDER / "config.yaml").read_text())
     del cfg["rpg"]["candidates"]
     (Path(one) / SHAPE_SUBFOLDER / "config.yaml").write_text(yaml.safe_dump(cfg))
     assert read_shape_config(one).candidates == 1  # a checkpoint that records none: one sample
-    assert recommended_candidates(RunParams(images=("a.png",), weights=str(SHIPPED.parent))) == 3
+    assert recommended_candidates(RunParams(images=("a.png",), weights=str(SHIPPED.parent))) == 6
     assert recommended_candidates(RunParams(weights=str(SHIPPED.parent))) == 1  # no views to choose by
     assert recommended_candidates(RunParams(images=("a.png",), init="inv", weights=str(SHIPPED.parent))) == 1
     for bad in (0, 17, 2.5, True):

@@ -81,7 +81,7 @@ image_processor:
     border_ratio: 0.15
 rpg:
   guidance: 2  # recommended CFG scale (the 16,000-step EMA in vae_xs-world's space, tools/bench_e2e.py --seeds 0,3,6, mean F / min F / CD: w = 2 0.908 / 0.832 / 0.0459 against w = 1 0.882 / 0.786 / 0.0521; rpg bench examples interp w = 2 0.039 / 0.928 against 0.050 / 0.894)
-  candidates: 3
+  candidates: 6  # samples chosen among by silhouette IoU; against 3 (seeds S..S+2, a subset): 50 test renders random --gt-cameras (runs/recon_test --shard 0/2) CD-L1 / F 0.0624 / 0.805 against 0.0702 / 0.777; rpg bench examples random / interp 0.0374 / 0.929, 0.0370 / 0.946 against 0.0407 / 0.904, 0.0371 / 0.944; tools/bench_e2e.py --seeds 0,6,12 0.931 / 0.865 / 0.0399 against 0.909 / 0.836 / 0.0438; real interp 0.065 against 0.078; README command cold 13.4 s against 11.8 s
   decode_band: null
   cpu_dtype: bf16  # where the CPU has native bf16 (else fp32); 2-core EPYC with avx512_bf16, 2 threads, against fp32: rpg bench examples random / interp 0.0407 / 0.904, 0.0371 / 0.944 against 0.0408 / 0.909, 0.0374 / 0.944 in 57 s against 63 s; tools/bench_e2e.py --seeds 0,3,6 0.908 / 0.835 / 0.0445 against 0.907 / 0.836 / 0.0447
   multiview: true
