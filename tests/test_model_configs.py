@@ -45,3 +45,19 @@ def test_candidates_recorded_defaulted_or_refused(tmp_path):
     for bad in (0, 17, 2.5, True):
         with pytest.raises(WeightsError, match=r"rpg.candidates must be an integer in 1..16"):
             read_shape_config(folder_with(tmp_path, f"c{bad}", candidates=bad))
+
+
+def test_silhouette_fit_steps_recorded_defaulted_or_refused(tmp_path):
+    from rpg_cli.pipeline import RunParams, recommended_fit_steps
+
+    assert read_shape_config(str(SHIPPED.parent)).silhouette_fit_steps == 30  # rpg-tiny fits its sample
+    none = folder_with(tmp_path, "a")
+    cfg = yaml.safe_load((Path(none) / SHAPE_SUBFOLDER / "config.yaml").read_text())
+    del cfg["rpg"]["silhouette_fit_steps"]
+    (Path(none) / SHAPE_SUBFOLDER / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert read_shape_config(none).silhouette_fit_steps == 0  # a checkpoint that records none: no fit
+    assert recommended_fit_steps(RunParams(images=("a.png",), weights=str(SHIPPED.parent))) == 30
+    assert recommended_fit_steps(RunParams(weights=str(SHIPPED.parent))) == 0  # no views, no silhouettes
+    for bad in (-1, 1001, 2.5, True):
+        with pytest.raises(WeightsError, match=r"rpg.silhouette_fit_steps must be an integer in 0..1000"):
+            read_shape_config(folder_with(tmp_path, f"f{bad}", silhouette_fit_steps=bad))

@@ -450,3 +450,38 @@ def test_reconstruct_reports_the_chosen_candidate(base, tmp_path):
     assert one["candidates"] is None and one["params"]["candidates"] == 1  # the random model records none
     res = CliRunner().invoke(app, [*args, "--candidates", "0", "-o", str(tmp_path / "c.ply")])
     assert res.exit_code == 2 and "--candidates" in res.output and not (tmp_path / "c.ply").exists()
+
+
+def test_fit_steps_fit_the_chosen_sample_to_the_silhouettes_where_the_solid_is_clipped(base, tmp_path):
+    """`--fit-steps N`: extract fits the chosen sample's latents to the masks (the fit's settings are the stage's
+    parameters, so only extract reruns), reports it, and meshes the fitted latents (`fit_to_silhouettes`,
+    reproducible from the stage's inputs); 0 keeps the earlier keys; without a hull clip there is no fit."""
+    from rpg_cli.errors import InputError
+    from rpg_cli.stages.common import StageContext
+    from rpg_cli.stages.extract import fit_to_silhouettes, latents_to_mesh
+
+    hull = replace(base, mask_refine="hull", octree_resolution=32, color="none")
+    wd = tmp_path / "w"
+    plain = run_pipeline(replace(hull, fit_steps=0), wd)
+    assert "silhouette_fit" not in plain.artifacts["extract"].header["params"]
+    ctx = StageContext(params=replace(hull, fit_steps=4), device="cpu")
+    fitted = run_pipeline(replace(hull, fit_steps=4), wd, ctx=ctx)
+    assert computed(fitted) == ["extract"]
+    params = fitted.artifacts["extract"].header["params"]
+    assert params["silhouette_fit"]["steps"] == 4 and params["silhouette_fit"]["version"] >= 1
+    report = fitted.artifacts["extract"].header["meta"]["silhouette_fit"]
+    assert report["steps"] == 4 and report["rays"] > 0 and report["rms_change"] > 0
+    rec, seg = fitted.artifacts["reconstruct"], fitted.artifacts["segment"]
+    views = (seg["recon_masks"], rec["w2c"], rec["intrinsics"])
+    z0 = torch.from_numpy(np.asarray(fitted.artifacts["denoise"]["z_data"]))
+    z, again, _ = fit_to_silhouettes(ctx, z0, params, views, seg["silhouette_masks"], seed=hull.seed)
+    assert again == report
+    v, _, _, _ = latents_to_mesh(ctx, z, params, hull=views)
+    np.testing.assert_array_equal(np.asarray(fitted.artifacts["extract"]["vertices"]), v.numpy().astype(np.float32))
+    before, after = (np.asarray(r.artifacts["extract"]["vertices"]) for r in (plain, fitted))
+    assert before.shape != after.shape or not np.array_equal(before, after)  # the fit moved the surface
+    assert computed(run_pipeline(replace(hull, fit_steps=0), wd)) == []  # no fit: the earlier artifacts
+    none = run_pipeline(replace(hull, mask_refine="none", fit_steps=4), tmp_path / "n", until="extract")
+    assert "silhouette_fit" not in none.artifacts["extract"].header["params"]  # no hull clip, no fit
+    with pytest.raises(InputError, match="--fit-steps"):
+        replace(hull, fit_steps=-1).validate()

@@ -110,6 +110,11 @@ class RunParams:
     """Samples generated from seeds `seed` … `seed + candidates − 1`; `extract` keeps the one whose solid agrees
     best with the input views' silhouettes (mean IoU through the run's cameras, `extract.candidate_scores`).
     None: the shape checkpoint's `rpg.candidates` (1 if it records none) with input views, 1 without."""
+    fit_steps: int | None = None
+    """Gradient steps that fit the extracted sample's latents to the input silhouettes (`extract`,
+    `geometry.silhouette_fit`: every mask pixel's ray must meet the solid inside the visual hull), where the
+    solid is clipped to the hull (cameras from the masks or the dataset's); 0: none. None: the shape
+    checkpoint's `rpg.silhouette_fit_steps` (0 if it records none)."""
     octree_resolution: int = 256
     """Grid resolution of the SDF for marching cubes."""
     hierarchical: bool = True
@@ -176,6 +181,8 @@ class RunParams:
         if (self.candidates or 1) > 1 and not self.images:
             raise InputError("--candidates: choosing among samples needs input views (their silhouettes); "
                              "this run has none")
+        if self.fit_steps is not None and not 0 <= self.fit_steps <= 1000:
+            raise InputError(f"--fit-steps: must be in 0..1000, got {self.fit_steps}")
         if not 1 <= self.steps <= 1000:
             raise InputError(f"--steps: must be in 1..1000, got {self.steps}")
         if self.inversion_steps is not None and not 1 <= self.inversion_steps <= 1000:
@@ -313,6 +320,8 @@ def run_pipeline(
         params = replace(params, mask_refine=recommended_mask_refine(params))
     if params.candidates is None:
         params = replace(params, candidates=recommended_candidates(params))
+    if params.fit_steps is None:
+        params = replace(params, fit_steps=recommended_fit_steps(params))
     if ctx is None:
         ctx = StageContext(params=params, device=params.device)
     else:
@@ -406,13 +415,23 @@ def recommended_guidance(params: RunParams) -> float:
 
 
 def recommended_candidates(params: RunParams) -> int:
-    """How many samples a run chooses among: the shape checkpoint's `rpg.candidates` (rpg-tiny records 3) where
+    """How many samples a run chooses among: the shape checkpoint's `rpg.candidates` (rpg-tiny records 6) where
     there are input views to score them against and random tokens to differ in (not `--init inv`), else 1."""
     from rpg_cli.stages.model_configs import shape_config
 
     if not params.images or params.init == "inv":  # nothing to choose by, or nothing random to choose among
         return 1
     return shape_config(StageContext(params=params)).candidates
+
+
+def recommended_fit_steps(params: RunParams) -> int:
+    """How many steps fit the sample to the silhouettes: the shape checkpoint's `rpg.silhouette_fit_steps` where
+    there are input views (the fit applies only where the solid is clipped to their hull, `extract`), else 0."""
+    from rpg_cli.stages.model_configs import shape_config
+
+    if not params.images:
+        return 0
+    return shape_config(StageContext(params=params)).silhouette_fit_steps
 
 
 def recommended_points_from(params: RunParams) -> str:

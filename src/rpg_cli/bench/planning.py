@@ -11,7 +11,7 @@ from typing import Any, Mapping, Sequence
 
 from rpg_cli.cache import file_digest
 from rpg_cli.errors import InputError
-from rpg_cli.pipeline import INITS, MAPPINGS, RunParams, recommended_candidates
+from rpg_cli.pipeline import INITS, MAPPINGS, RunParams, recommended_candidates, recommended_fit_steps
 
 BENCH_VERSION = 1
 """Part of every row's parameter hash: a change of the evaluation code never reuses old rows."""
@@ -30,7 +30,7 @@ INIT_LABELS = {
 #: Run parameters that belong to a row's record (its "parameters" columns), in CSV order.
 PARAM_COLUMNS = (
     "init", "mapping", "c_min", "scale", "steps", "inversion_steps", "order", "guidance", "seed", "candidates",
-    "octree_resolution", "knn", "query_tokens", "diffusion", "recon_kind", "align",
+    "fit_steps", "octree_resolution", "knn", "query_tokens", "diffusion", "recon_kind", "align",
 )
 
 
@@ -186,6 +186,7 @@ class BenchSpec:
             "guidance": b.guidance,
             "seed": b.seed,
             "candidates": b.candidates,
+            "fit_steps": b.fit_steps,
             "octree_resolution": b.octree_resolution,
             "samples": self.samples,
             "threshold": self.threshold,
@@ -237,6 +238,8 @@ def param_hash(params: RunParams, spec: BenchSpec, weights_ids: Mapping[str, str
     rec = {k: v for k, v in asdict(params).items() if k not in ("images", "device", "weights", "recon_weights", "dtype")}
     if rec.get("candidates") == 1:
         del rec["candidates"]  # added later: one sample keeps the rows' earlier hashes
+    if not rec.get("fit_steps"):
+        rec.pop("fit_steps", None)  # added later: no fit keeps the rows' earlier hashes
     rec["images"] = [Path(f).name for f in params.images]
     rec["gt_points"] = bool(params.gt_points)
     rec["gt_cameras"] = bool(params.gt_cameras)
@@ -296,6 +299,8 @@ def plan(spec: BenchSpec) -> tuple[list[str], list[PlannedRow]]:
                 p.validate()
                 if p.candidates is None:  # the checkpoint's, per row (`inv` has nothing random to choose among)
                     p = replace(p, candidates=recommended_candidates(p))
+                if p.fit_steps is None:
+                    p = replace(p, fit_steps=recommended_fit_steps(p))
             except InputError as e:
                 raise InputError(f"{obj}: {e}") from None
             if dtypes is None:  # a dtype the device cannot run: exit 2 before any row runs

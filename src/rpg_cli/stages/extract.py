@@ -13,7 +13,12 @@ the colour stage projects with.
 With `--candidates N`, `denoise` hands over N samples; each is meshed coarsely as it would be meshed (turned
 and clipped), seen through the run's cameras, and the one with the best mean silhouette IoU against the input
 masks is extracted (`candidate_scores`; test-time use of the masks: a sample that lost a chair's back or grew
-a limb the views do not show scores lower)."""
+a limb the views do not show scores lower).
+
+With `--fit-steps N` (rpg-tiny: the checkpoint's `rpg.silhouette_fit_steps`), where the solid is clipped to the
+hull, the chosen sample's latents then take N gradient steps so that every mask pixel's ray meets the solid
+inside the hull (`fit_to_silhouettes`, `geometry.silhouette_fit`): the clip removes what a sample grew outside
+the silhouettes, the fit grows what it left out (a missing leg, a pipe's bend)."""
 
 from __future__ import annotations
 
@@ -88,7 +93,21 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
         "max_faces": p.max_faces,
         **({"candidates": {"resolution": CANDIDATE_RESOLUTION, "score": "mean_silhouette_iou"}}
            if p.candidates > 1 else {}),
+        **({"silhouette_fit": fit_settings(p)} if clips_to_hull(p) and (p.fit_steps or 0) > 0 else {}),
     }
+
+
+SILHOUETTE_FIT_VERSION = 1
+"""Bumped when `fit_to_silhouettes` changes what it computes (part of the stage's parameters)."""
+
+
+def fit_settings(p) -> dict[str, Any]:
+    """The silhouette fit's settings as the stage records them: `FitSettings` at `--fit-steps`, its version."""
+    from dataclasses import asdict
+
+    from rpg_cli.geometry.silhouette_fit import FitSettings
+
+    return {**asdict(FitSettings(steps=int(p.fit_steps))), "version": SILHOUETTE_FIT_VERSION}
 
 
 def weights(p, ctx: StageContext) -> dict[str, str]:
@@ -309,6 +328,53 @@ def candidate_scores(ctx: StageContext, z: torch.Tensor, params: Mapping[str, An
     return torch.tensor(scores, dtype=torch.float64), queries
 
 
+def fit_to_silhouettes(ctx: StageContext, z: torch.Tensor, params: Mapping[str, Any], views, fine_masks: np.ndarray,
+                       seed: int) -> tuple[torch.Tensor, dict[str, Any], int]:
+    """DiT-space latents `[T, C]`, the views (masks, w2c, K) and the segment stage's finer silhouette masks ->
+    (the latents after `params["silhouette_fit"]`'s steps, report, decoder queries). The solid is first turned as
+    `latents_to_mesh` would turn it (`hull_fit`, `best_quarter_turn`; unturned where the clip would not apply,
+    keeping less than `keep_min` of the solid: a sample that lost most of what the views show, a tripod without
+    its legs, is the one the fit helps most, and `latents_to_mesh` decides the clip again afterwards). Each mask
+    pixel's ray is sampled inside the visual hull of the finer masks (`hull_depth_interval`, the tolerance the
+    reconstruction's points use), and `fit_latents` pulls the field up where a ray misses the solid. The rays of
+    each step are drawn by a generator seeded with `seed` (deterministic)."""
+    from rpg_cli.geometry.silhouette_fit import FitSettings, fit_latents, hull_ray_samples
+    from rpg_cli.geometry.silhouette_poses import hull_depth_interval
+
+    s = dict(params["silhouette_fit"])
+    s.pop("version", None)
+    settings = FitSettings(**s)
+    hc = params["hull_clip"]
+    fn, batch = decoded_field(ctx, z)
+    field = hull_field(*views, margin_px=float(hc["margin_px"]))
+    check = min(int(params["octree_resolution"]), int(hc["check_resolution"]))
+    fit = hull_fit(fn, field, views, check, params["bounds"], batch, slope=float(hc["slope"]))
+    queries = (check + 1) ** 3
+    k = best_quarter_turn(fit["iou"], fit["kept"], float(hc["turn_min_gain"]))
+    if fit["kept"][k] < float(hc["keep_min"]):
+        k = 0  # no clip would apply, so no turn (`fitted_to_hull`); the fit may still make the solid fit the hull
+    masks, w2c, K = (torch.as_tensor(np.asarray(x)) for x in views)
+    fine = torch.from_numpy(np.asarray(fine_masks, bool))
+    unit = fine.shape[-1] / masks.shape[-1]
+    z_in, z_out = hull_depth_interval(masks.bool(), w2c.double(), K.double(), margin_px=float(hc["margin_px"]) * unit,
+                                      carve_masks=fine)
+    rays = hull_ray_samples(masks.bool(), w2c, K, z_in, z_out, settings.samples, bound=float(params["bounds"]))
+    rays = rays @ quarter_turn(k).float()  # the turned solid's field at X is the solid's at X R_k (`turned`)
+    model = ctx.shape_model()
+    vae = model.vae
+    dtype = next(vae.parameters()).dtype
+    scale = float(model.scale_factor)
+
+    def values(zz: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+        kv = vae.geo_decoder.keys_values(vae.decode((zz / scale).to(ctx.device, dtype)[None]))
+        return vae.geo_decoder(X.to(ctx.device, torch.float32)[None], kv=kv)[0, :, 0].float().cpu()
+
+    gen = torch.Generator().manual_seed(int(seed))
+    z_fit, report = fit_latents(values, z.float(), rays, settings, gen)
+    queries += settings.steps * min(settings.rays, rays.shape[0]) * settings.samples
+    return z_fit, {**report, "turn_deg": 90 * k}, queries
+
+
 def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, Any]) -> StageOutput:
     z = torch.from_numpy(np.asarray(inputs["denoise"]["z_data"], np.float32))
     hull = views = None
@@ -324,8 +390,14 @@ def run(ctx: StageContext, inputs: Mapping[str, Artifact], params: Mapping[str, 
         chosen = {"candidate": best, "candidate_seed": int(ctx.params.seed) + best,
                   "candidate_iou": [round(float(x), 4) for x in scores]}
         z = z[best]
+    fitted: dict[str, Any] = {}
+    if params.get("silhouette_fit") and hull is not None:
+        seed = int(ctx.params.seed) + int(chosen.get("candidate", 0))
+        z, report, fit_queries = fit_to_silhouettes(ctx, z, params, hull, inputs["segment"]["silhouette_masks"], seed)
+        fitted = {"silhouette_fit": report}
+        score_queries += fit_queries
     v, f, queries, clip = latents_to_mesh(ctx, z, params, hull=hull)
     return StageOutput(
         arrays={"vertices": v.numpy().astype(np.float32), "faces": f.numpy().astype(np.int64)},
-        meta={"decoder_queries": int(queries + score_queries), "faces": int(f.shape[0]), **clip, **chosen},
+        meta={"decoder_queries": int(queries + score_queries), "faces": int(f.shape[0]), **clip, **chosen, **fitted},
     )

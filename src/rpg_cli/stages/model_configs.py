@@ -44,6 +44,8 @@ class ShapeConfigSummary:
     """`rpg.cpu_dtype`: the dtype `--dtype auto` picks on a CPU that runs it natively (None: none recorded)."""
     candidates: int = 1
     """`rpg.candidates`: samples a run with input views chooses among by their silhouettes (`--candidates`)."""
+    silhouette_fit_steps: int = 0
+    """`rpg.silhouette_fit_steps`: steps fitting the extracted sample to the silhouettes (`--fit-steps`)."""
 
 
 def shape_config(ctx: "StageContext") -> ShapeConfigSummary:
@@ -89,6 +91,7 @@ def read_shape_config(folder: str) -> ShapeConfigSummary:
             decode_band=_decode_band(rpg.get("decode_band", 0.95), path),
             cpu_dtype=_cpu_dtype(rpg.get("cpu_dtype"), path),
             candidates=_candidates(rpg.get("candidates", 1), path),
+            silhouette_fit_steps=_fit_steps(rpg.get("silhouette_fit_steps", 0), path),
         )
     except WeightsError:  # already names the file and the field
         raise
@@ -109,6 +112,13 @@ def _candidates(value: Any, path: Path) -> int:
     """`rpg.candidates`: an integer in 1..16."""
     if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 16:
         raise WeightsError(f"{path}: rpg.candidates must be an integer in 1..16, got {value!r}")
+    return value
+
+
+def _fit_steps(value: Any, path: Path) -> int:
+    """`rpg.silhouette_fit_steps`: an integer in 0..1000."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 1000:
+        raise WeightsError(f"{path}: rpg.silhouette_fit_steps must be an integer in 0..1000, got {value!r}")
     return value
 
 
