@@ -62,9 +62,13 @@ def test_reconstructions_are_close_to_the_ground_truth(metrics):
     # `python tools/bench_e2e.py --seeds 0,6,12` 0.931 / 0.865 / 0.0399 against three's 0.909 / 0.836 / 0.0438,
     # seed means 0.943 / 0.931 / 0.919, lowest minimum 0.850). Hence mean F 0.91 -> 0.92, min F 0.80 -> 0.82 and
     # CD 0.046 -> 0.044.
+    # The silhouette fit of the chosen sample (`rpg.silhouette_fit_steps: 30`): car 0.914, chair 0.971, lamp 0.951,
+    # vase 0.997 (mean 0.958, min 0.914, CD 0.0369 at seed 0; over seeds 0 / 6 / 12 0.952 / 0.898 / 0.0367, seed
+    # means 0.958 / 0.947 / 0.951, lowest minimum 0.874). Hence mean F 0.92 -> 0.94, min F 0.82 -> 0.86 and CD 0.044
+    # -> 0.040.
     # A blob or a mis-wired stage (e.g. guidance 5, cameras in the wrong frame) scores F ≈ 0.3-0.5.
     f = {k: m["fscore"] for k, m in metrics.items()}
     cd = {k: m["chamfer_l1"] for k, m in metrics.items()}
-    assert sum(f.values()) / len(f) >= 0.92, f
-    assert min(f.values()) >= 0.82, f
-    assert sum(cd.values()) / len(cd) < 0.044, cd
+    assert sum(f.values()) / len(f) >= 0.94, f
+    assert min(f.values()) >= 0.86, f
+    assert sum(cd.values()) / len(cd) < 0.040, cd

@@ -448,6 +448,13 @@ def test_reconstruct_reports_the_chosen_candidate(base, tmp_path):
     assert res.exit_code == 0 and f"sample: seed {chosen['seed']} of 2 candidates" in res.output
     one = json.loads(CliRunner().invoke(app, [*args, "--json", "-o", str(tmp_path / "b.ply")]).stdout)
     assert one["candidates"] is None and one["params"]["candidates"] == 1  # the random model records none
+    assert one["silhouette_fit"] is None and one["params"]["fit_steps"] == 0
+    fitted = CliRunner().invoke(app, [*args, "--fit-steps", "2", "--json", "-o", str(tmp_path / "f.ply")])
+    assert fitted.exit_code == 0, fitted.output
+    fit = json.loads(fitted.stdout)["silhouette_fit"]
+    assert fit["steps"] == 2 and fit["rays"] > 0 and 0.0 <= fit["covered_last"] <= 1.0
+    res = CliRunner().invoke(app, [*args, "--fit-steps", "2", "-o", str(tmp_path / "f.ply")])
+    assert res.exit_code == 0 and "silhouette fit: 2 steps, mask rays meeting the solid" in res.output
     res = CliRunner().invoke(app, [*args, "--candidates", "0", "-o", str(tmp_path / "c.ply")])
     assert res.exit_code == 2 and "--candidates" in res.output and not (tmp_path / "c.ply").exists()
 

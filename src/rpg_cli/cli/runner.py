@@ -169,12 +169,16 @@ def execute(
     for note in (color or {}).get("notes", []):
         warn(f"colour: {note}")
     chosen = candidate_summary(result)
+    fit = fit_summary(result)
     if not quiet:
         CONSOLE.print(summary_table(result))
         if chosen is not None:
             ious = " / ".join(f"{x:.2f}" for x in chosen["ious"])
             CONSOLE.print(f"sample: seed {chosen['seed']} of {len(chosen['ious'])} candidates "
                           f"(mean silhouette IoU {ious})")
+        if fit is not None and "covered_first" in fit:
+            CONSOLE.print(f"silhouette fit: {fit['steps']} steps, mask rays meeting the solid "
+                          f"{fit['covered_first']:.0%} -> {fit['covered_last']:.0%}")
         if color_table(color) is not None:
             CONSOLE.print(color_table(color))
         for name, path in outputs.items():
@@ -189,6 +193,7 @@ def execute(
         "cache_hits": sum(r.cached for r in result.records),
         "color": color,
         "candidates": chosen,
+        "silhouette_fit": fit,
         "params": {k: v for k, v in _record(params).items() if k != "device"},
         "device": params.device,
         "dtypes": dict(result.dtypes),
@@ -204,6 +209,14 @@ def candidate_summary(result) -> dict[str, Any] | None:
     if "candidate_iou" not in meta:
         return None
     return {"index": meta["candidate"], "seed": meta["candidate_seed"], "ious": meta["candidate_iou"]}
+
+
+def fit_summary(result) -> dict[str, Any] | None:
+    """`--fit-steps`: the silhouette fit's report (steps, rays, the fraction of a step's mask rays that meet the
+    solid at the first and the last step, the latents' RMS change); None where no fit ran."""
+    ext = result.artifacts.get("extract")
+    meta = ext.header.get("meta", {}) if ext is not None else {}
+    return meta.get("silhouette_fit")
 
 
 def _record(params: RunParams) -> dict[str, Any]:

@@ -97,8 +97,9 @@ def params(p, ctx: StageContext) -> dict[str, Any]:
     }
 
 
-SILHOUETTE_FIT_VERSION = 1
-"""Bumped when `fit_to_silhouettes` changes what it computes (part of the stage's parameters)."""
+SILHOUETTE_FIT_VERSION = 2
+"""Bumped when `fit_to_silhouettes` changes what it computes (part of the stage's parameters; 2: the rays'
+intervals cut to the cube)."""
 
 
 def fit_settings(p) -> dict[str, Any]:
