@@ -22,6 +22,16 @@ def folder_with(tmp_path: Path, name: str, **rpg) -> str:
     return str(tmp_path / name)
 
 
+def folder_without(tmp_path: Path, name: str, key: str) -> str:
+    """The shipped shape config with `rpg.<key>` removed (a checkpoint that records none)."""
+    folder = folder_with(tmp_path, name)
+    path = Path(folder) / SHAPE_SUBFOLDER / "config.yaml"
+    cfg = yaml.safe_load(path.read_text())
+    del cfg["rpg"][key]
+    path.write_text(yaml.safe_dump(cfg))
+    return folder
+
+
 def test_decode_band_number_null_or_refused(tmp_path):
     assert read_shape_config(folder_with(tmp_path, "a", decode_band=0.25)).decode_band == 0.25
     # null: hierarchical decoding refines by the sign-change test alone
@@ -34,10 +44,7 @@ def test_candidates_recorded_defaulted_or_refused(tmp_path):
     from rpg_cli.pipeline import RunParams, recommended_candidates
 
     assert read_shape_config(str(SHIPPED.parent)).candidates == 6  # rpg-tiny chooses among 6 samples
-    one = folder_with(tmp_path, "a")
-    cfg = yaml.safe_load((Path(one) / SHAPE_SUBFOLDER / "config.yaml").read_text())
-    del cfg["rpg"]["candidates"]
-    (Path(one) / SHAPE_SUBFOLDER / "config.yaml").write_text(yaml.safe_dump(cfg))
+    one = folder_without(tmp_path, "a", "candidates")
     assert read_shape_config(one).candidates == 1  # a checkpoint that records none: one sample
     assert recommended_candidates(RunParams(images=("a.png",), weights=str(SHIPPED.parent))) == 6
     assert recommended_candidates(RunParams(weights=str(SHIPPED.parent))) == 1  # no views to choose by
@@ -51,10 +58,7 @@ def test_silhouette_fit_steps_recorded_defaulted_or_refused(tmp_path):
     from rpg_cli.pipeline import RunParams, recommended_fit_steps
 
     assert read_shape_config(str(SHIPPED.parent)).silhouette_fit_steps == 30  # rpg-tiny fits its sample
-    none = folder_with(tmp_path, "a")
-    cfg = yaml.safe_load((Path(none) / SHAPE_SUBFOLDER / "config.yaml").read_text())
-    del cfg["rpg"]["silhouette_fit_steps"]
-    (Path(none) / SHAPE_SUBFOLDER / "config.yaml").write_text(yaml.safe_dump(cfg))
+    none = folder_without(tmp_path, "a", "silhouette_fit_steps")
     assert read_shape_config(none).silhouette_fit_steps == 0  # a checkpoint that records none: no fit
     assert recommended_fit_steps(RunParams(images=("a.png",), weights=str(SHIPPED.parent))) == 30
     assert recommended_fit_steps(RunParams(weights=str(SHIPPED.parent))) == 0  # no views, no silhouettes

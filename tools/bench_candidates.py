@@ -95,6 +95,11 @@ def score_object(ctx, bench_dir: Path, row: dict, gt_mesh: Path, resolution: int
             "fscore": fs, "chamfer_l1": cds, "resolution": int(resolution), "samples": int(samples)}
 
 
+def read_records(paths: str) -> list[dict]:
+    """The records of comma-separated JSONL files, in order (blank lines skipped)."""
+    return [json.loads(x) for p in paths.split(",") for x in Path(p).read_text().splitlines() if x.strip()]
+
+
 def _spearman(a, b) -> float:
     from scipy.stats import spearmanr
 
@@ -137,8 +142,7 @@ def main(argv=None) -> int:
     ap.add_argument("--report", help="JSONL file(s), comma-separated: print the summary and exit")
     a = ap.parse_args(argv)
     if a.report:
-        recs = [json.loads(x) for p in a.report.split(",") for x in Path(p).read_text().splitlines() if x.strip()]
-        print(json.dumps(report(recs), indent=1))
+        print(json.dumps(report(read_records(a.report)), indent=1))
         return 0
     if not a.bench or not a.out:
         ap.error("bench folder(s) and -o are required unless --report")

@@ -26,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_candidates import _artifact, _gt_mesh, _rows  # noqa: E402
+from bench_candidates import _artifact, _gt_mesh, _rows, read_records  # noqa: E402
 
 
 def fit_object(ctx, bench_dir: Path, row: dict, gt_mesh: Path, settings: dict, resolution: int, samples: int,
@@ -99,8 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--report", help="JSONL file(s), comma-separated: print the summary and exit")
     a = ap.parse_args(argv)
     if a.report:
-        recs = [json.loads(x) for p in a.report.split(",") for x in Path(p).read_text().splitlines() if x.strip()]
-        print(json.dumps(report(recs), indent=1))
+        print(json.dumps(report(read_records(a.report)), indent=1))
         return 0
     if not a.bench:
         ap.error("bench folder(s) required unless --report")
