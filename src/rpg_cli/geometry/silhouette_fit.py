@@ -41,7 +41,7 @@ class FitSettings:
     """Field value (the decoder's units; rpg-tiny's SDF logits rise about 20 per world unit across the surface)
     that a ray's soft maximum must reach to cost nothing: 0, just meeting the solid (stricter margins fatten it
     towards the hull: 20 test renders' mean F@0.1 0.740 at margin 1, sharpness 2, against 0.890 at 0 and 8, and
-    0.810 unfitted; `runs/diag`-style sweep quoted in the README)."""
+    0.810 unfitted; `tools/bench_silhouette_fit.py`, quoted in the README)."""
     sharpness: float = 8.0
     """Sharpness of the soft maximum along a ray (log-mean-exp; → ∞: the maximum)."""
 
