@@ -231,18 +231,27 @@ def decoded_field(ctx: StageContext, z_scaled: torch.Tensor):
     return vae.sdf_fn(tokens), batch
 
 
+def hull_turn(fn, field, params: Mapping[str, Any], batch: int, views) -> tuple[int, bool, dict[str, list[float]], int]:
+    """How the solid `fn` meets the hull `field` of `views` (masks, w2c, K), with `params["hull_clip"]`'s settings ->
+    (the quarter turn k about +Y it is turned by, whether it is clipped, `hull_fit`'s kept fractions and IoUs per
+    turn, the check grid's resolution). The turn is `best_quarter_turn`'s where the clip applies (the turned solid
+    keeps at least `keep_min` inside the hull), else 0: no clip, no turn, the solid stays as generated."""
+    hc = params["hull_clip"]
+    check = min(int(params["octree_resolution"]), int(hc["check_resolution"]))
+    fit = hull_fit(fn, field, views, check, params["bounds"], batch, slope=float(hc["slope"]))
+    k = best_quarter_turn(fit["iou"], fit["kept"], float(hc["turn_min_gain"]))
+    clipped = fit["kept"][k] >= float(hc["keep_min"])
+    return (k if clipped else 0), clipped, fit, check
+
+
 def fitted_to_hull(fn, field, params: Mapping[str, Any], batch: int, views):
     """The solid `fn` turned by the quarter turn about +Y that fits the hull `field` of `views` (masks, w2c, K)
     best, then clipped to it (`params["hull_clip"]`'s settings; skipped when it would keep less than `keep_min`)
     -> (field function, clip report: kept fractions and silhouette IoUs per turn, those of the turn taken, the
     turn, whether it clipped; decoder queries; the clipped solid's IoU on the check grid, or None unclipped)."""
     hc = params["hull_clip"]
-    check = min(int(params["octree_resolution"]), int(hc["check_resolution"]))
-    fit = hull_fit(fn, field, views, check, params["bounds"], batch, slope=float(hc["slope"]))
+    k, clipped, fit, check = hull_turn(fn, field, params, batch, views)
     kept, iou = fit["kept"], fit["iou"]
-    k = best_quarter_turn(iou, kept, float(hc["turn_min_gain"]))
-    clipped = kept[k] >= float(hc["keep_min"])
-    k = k if clipped else 0  # no clip, no turn: the solid stays as generated
     clip = {"hull_kept": round(kept[k], 4), "hull_kept_turns": [round(x, 4) for x in kept],
             "hull_iou": round(iou[k], 4), "hull_iou_turns": [round(x, 4) for x in iou],
             "hull_turn_deg": 90 * k, "hull_clipped": clipped}
@@ -333,7 +342,7 @@ def fit_to_silhouettes(ctx: StageContext, z: torch.Tensor, params: Mapping[str, 
                        seed: int) -> tuple[torch.Tensor, dict[str, Any], int]:
     """DiT-space latents `[T, C]`, the views (masks, w2c, K) and the segment stage's finer silhouette masks ->
     (the latents after `params["silhouette_fit"]`'s steps, report, decoder queries). The solid is first turned as
-    `latents_to_mesh` would turn it (`hull_fit`, `best_quarter_turn`; unturned where the clip would not apply,
+    `latents_to_mesh` would turn it (`hull_turn`; unturned where the clip would not apply,
     keeping less than `keep_min` of the solid: a sample that lost most of what the views show, a tripod without
     its legs, is the one the fit helps most, and `latents_to_mesh` decides the clip again afterwards). Each mask
     pixel's ray is sampled inside the visual hull of the finer masks (`hull_depth_interval`, the tolerance the
@@ -348,12 +357,8 @@ def fit_to_silhouettes(ctx: StageContext, z: torch.Tensor, params: Mapping[str, 
     hc = params["hull_clip"]
     fn, batch = decoded_field(ctx, z)
     field = hull_field(*views, margin_px=float(hc["margin_px"]))
-    check = min(int(params["octree_resolution"]), int(hc["check_resolution"]))
-    fit = hull_fit(fn, field, views, check, params["bounds"], batch, slope=float(hc["slope"]))
+    k, _, _, check = hull_turn(fn, field, params, batch, views)  # unturned where no clip would apply
     queries = (check + 1) ** 3
-    k = best_quarter_turn(fit["iou"], fit["kept"], float(hc["turn_min_gain"]))
-    if fit["kept"][k] < float(hc["keep_min"]):
-        k = 0  # no clip would apply, so no turn (`fitted_to_hull`); the fit may still make the solid fit the hull
     masks, w2c, K = (torch.as_tensor(np.asarray(x)) for x in views)
     fine = torch.from_numpy(np.asarray(fine_masks, bool))
     unit = fine.shape[-1] / masks.shape[-1]
