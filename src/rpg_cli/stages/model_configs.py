@@ -108,18 +108,21 @@ def _decode_band(value: Any, path: Path) -> float | None:
     return float(value)
 
 
+def _bounded_int(value: Any, path: Path, name: str, lo: int, hi: int) -> int:
+    """`rpg.<name>`: an integer (not a bool) in lo..hi, else a WeightsError naming the file and the field."""
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise WeightsError(f"{path}: rpg.{name} must be an integer in {lo}..{hi}, got {value!r}")
+    return value
+
+
 def _candidates(value: Any, path: Path) -> int:
     """`rpg.candidates`: an integer in 1..16."""
-    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 16:
-        raise WeightsError(f"{path}: rpg.candidates must be an integer in 1..16, got {value!r}")
-    return value
+    return _bounded_int(value, path, "candidates", 1, 16)
 
 
 def _fit_steps(value: Any, path: Path) -> int:
     """`rpg.silhouette_fit_steps`: an integer in 0..1000."""
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 1000:
-        raise WeightsError(f"{path}: rpg.silhouette_fit_steps must be an integer in 0..1000, got {value!r}")
-    return value
+    return _bounded_int(value, path, "silhouette_fit_steps", 0, 1000)
 
 
 def _find(d: Any, key: str) -> Any:
